@@ -1,0 +1,27 @@
+"""formation: distributed, scalable leader–follower formation control of UGVs on TorchRL.
+
+The public surface::
+
+    from formation import Formation, FormationEnv
+    env = FormationEnv(formation="paper-9", num_envs=64, seed=0)
+"""
+
+from formation.config import EnvConfig
+from formation.env import FormationEnv
+from formation.events import Event
+from formation.scenario import evaluation_bank
+from formation.tree import LEFT, RIGHT, Follower, Formation, FormationError
+
+__all__ = [
+    "EnvConfig",
+    "Event",
+    "Follower",
+    "Formation",
+    "FormationEnv",
+    "FormationError",
+    "LEFT",
+    "RIGHT",
+    "evaluation_bank",
+]
+
+__version__ = "0.1.0"

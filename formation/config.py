@@ -1,0 +1,151 @@
+"""Every parameter of the task, with SPEC.md's defaults.
+
+``[paper]`` values come from the paper's tables, ``[ours]`` are this project's choices (SPEC.md
+marks each). Units: m, s, rad.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+__all__ = ["EnvConfig"]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Parameters of :class:`formation.FormationEnv` (SPEC.md §2, §3, §5, §7).
+
+    Unknown keys and wrong types are rejected by :meth:`replace` / :meth:`from_dict`.
+    """
+
+    # World (§2)
+    map_half_size: float = 250.0
+    """The map is [-map_half_size, map_half_size]^2, m [paper: 500 m x 500 m]."""
+    target: tuple[float, float] = (210.0, 210.0)
+    """Target position, m [paper]."""
+    target_radius: float = 10.0
+    """The leader reaches the target within this distance, m [ours]."""
+    leader_start: tuple[float, float] = (-200.0, -200.0)
+    """Leader's initial position, m [paper]; moved inward for formations that would not fit."""
+    start_scale: float = 1.0 / math.sqrt(2.0)
+    """Followers start at the nominal formation shrunk by this factor [inferred from the paper]."""
+    start_margin: float = 10.0
+    """Every vehicle starts at least this far inside the map, m [ours]."""
+    dt: float = 0.5
+    """Step length, s [ours]."""
+    max_steps: int = 400
+    """Episode limit in steps [ours]."""
+    vehicle_radius: float = 1.0
+    """Vehicle disc radius, m [ours]."""
+
+    # Obstacles (§2)
+    min_obstacles: int = 4
+    max_obstacles: int = 8
+    min_obstacle_radius: float = 8.0
+    max_obstacle_radius: float = 20.0
+    start_clearance: float = 60.0
+    """Obstacle surfaces stay this far from the leader's start, m [ours]."""
+    vehicle_start_clearance: float = 5.0
+    """An obstacle within this distance of any vehicle's start is removed, m [ours]."""
+    target_clearance: float = 30.0
+    """Obstacle surfaces stay this far from the target, m [ours]."""
+    obstacle_gap: float = 0.0
+    """Minimum gap between two obstacles, m [ours]."""
+    eval_bank_size: int = 100
+    """Number of layouts in the evaluation bank (seeds 0..size-1) [ours]."""
+
+    # Vehicles (§3)
+    leader_speed: float = 10.0
+    """The leader's constant speed, m/s [paper]."""
+    leader_max_turn_rate: float = math.pi / 6
+    """Leader's |omega| limit, rad/s [ours]."""
+    follower_max_turn_rate: float = math.pi / 3
+    """Followers' |omega| limit, rad/s [ours]."""
+    follower_max_accel: float = 1.0
+    """Followers' |a| limit, m/s^2 [paper]."""
+    follower_initial_speed: float = 10.0
+    """m/s [paper]."""
+    follower_min_speed: float = 0.0
+    follower_max_speed: float = 20.0
+    initial_heading: float = math.pi / 2
+    """rad, north [inferred]."""
+
+    # Sensing (§5)
+    sensing_range: float = 100.0
+    """m [ours]."""
+    num_sensed_obstacles: int = 4
+    num_sensed_neighbours: int = 2
+    leader_sees_half_width: bool = False
+    """Append the formation's half-width / sensing_range to the leader's observation [ours]."""
+
+    # Rewards (§7)
+    goal_reward: float = 100.0
+    collision_penalty: float = 100.0
+    formation_error_cap: float = 2.0
+    heading_weight: float = 0.1
+    in_slot_bonus: float = 0.1
+    in_slot_radius: float = 1.0
+    """m."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.type == "float" and (
+                isinstance(value, bool) or not isinstance(value, int | float)
+            ):
+                raise TypeError(f"EnvConfig.{f.name} must be a number, got {value!r}")
+            if f.type == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+                raise TypeError(f"EnvConfig.{f.name} must be an integer, got {value!r}")
+            if f.type == "bool" and not isinstance(value, bool):
+                raise TypeError(f"EnvConfig.{f.name} must be true or false, got {value!r}")
+        checks = [
+            (self.dt > 0, "dt must be > 0"),
+            (self.max_steps >= 1, "max_steps must be >= 1"),
+            (self.map_half_size > 0, "map_half_size must be > 0"),
+            (
+                0 <= self.min_obstacles <= self.max_obstacles,
+                "need 0 <= min_obstacles <= max_obstacles",
+            ),
+            (
+                0 < self.min_obstacle_radius <= self.max_obstacle_radius,
+                "need 0 < min_obstacle_radius <= max_obstacle_radius",
+            ),
+            (self.sensing_range > 0, "sensing_range must be > 0"),
+            (self.num_sensed_obstacles >= 1, "num_sensed_obstacles must be >= 1"),
+            (self.num_sensed_neighbours >= 1, "num_sensed_neighbours must be >= 1"),
+            (self.follower_min_speed <= self.follower_max_speed, "need min speed <= max speed"),
+            (self.vehicle_radius > 0, "vehicle_radius must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"EnvConfig: {message}")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> EnvConfig:
+        """Builds a config from a mapping; an unknown key raises ``TypeError`` naming it."""
+        return cls().replace(**dict(data))
+
+    def replace(self, **changes) -> EnvConfig:
+        """A copy with some fields changed; an unknown name raises ``TypeError`` naming it."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise TypeError(
+                f"unknown EnvConfig key(s) {unknown}; known keys: {', '.join(sorted(names))}"
+            )
+        for key in ("target", "leader_start"):
+            if key in changes:
+                value = tuple(float(v) for v in changes[key])
+                if len(value) != 2:
+                    raise TypeError(f"EnvConfig.{key} must be a pair (x, y), got {changes[key]!r}")
+                changes[key] = value
+        for f in dataclasses.fields(self):
+            value = changes.get(f.name)
+            if f.type == "float" and isinstance(value, int) and not isinstance(value, bool):
+                changes[f.name] = float(value)
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

@@ -1,0 +1,464 @@
+"""FormationEnv: a batched TorchRL environment of leader–follower UGV formations.
+
+Thin glue: the state lives in tensors on the env, the physics in :mod:`formation.dynamics`,
+collisions in :mod:`formation.geometry`, the tree in :mod:`formation.tree`, layouts in
+:mod:`formation.scenario`, observations in :mod:`formation.observations` and rewards in
+:mod:`formation.rewards`. Every formation of the batch is stepped at once; vehicles and
+environments are tensor dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from formation.config import EnvConfig
+from formation.dynamics import unicycle_step
+from formation.events import Event
+from formation.geometry import closest_approach_distance, segment_point_distance
+from formation.observations import (
+    follower_observation,
+    follower_observation_size,
+    leader_observation,
+    leader_observation_size,
+    neighbour_features,
+    obstacle_features,
+)
+from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS, follower_terms, leader_terms
+from formation.scenario import clear_starts, evaluation_bank, explicit_layout, sample_layouts
+from formation.tree import Formation, FormationError, as_formation
+
+__all__ = ["FormationEnv"]
+
+GROUPS = ("leader", "followers")
+
+
+class FormationEnv(EnvBase):
+    """Leader–follower formations of unicycle UGVs (SPEC.md), ``batch_size=[num_envs]``.
+
+    Groups ``"leader"`` (1 vehicle) and ``"followers"`` (``N = num_vehicles - 1``, in the
+    formation's order) are sub-TensorDicts of batch shape ``[num_envs, n]`` holding
+    ``observation``, ``action`` (leader ``[..., 1]`` = omega, followers ``[..., 2]`` = (omega, a),
+    both in [-1, 1]), ``reward`` ``[..., 1]``, ``done``/``terminated``/``truncated``
+    ``[..., 1]``, the state ``position`` ``[..., 2]`` (world frame, m), ``heading`` ``[..., 1]``
+    (rad), ``speed`` ``[..., 1]`` (m/s), ``event`` ``[..., 1]`` (this vehicle's
+    :class:`~formation.events.Event` at this step) and ``reward_terms`` (one ``[..., 1]`` entry
+    per term). Followers also carry ``slot`` ``[..., 2]`` (desired position, world frame) and
+    ``slot_error`` ``[..., 1]`` (m). The root holds ``done``/``terminated``/``truncated``
+    ``[num_envs, 1]``, ``event`` (what ended the episode) and ``step_count``.
+
+    A vehicle is ``terminated`` only by its own event (the leader: the target or its own
+    collision; a follower: its own collision); every other vehicle of an episode that ended is
+    ``truncated`` (SPEC.md §7). All vehicles of a formation reset together.
+
+    Args:
+        formation: a :class:`~formation.tree.Formation`, a preset name (``"paper-9"``) or a
+            formation file path.
+        num_envs: number of formations stepped at once.
+        obstacles: ``None`` for a random layout per episode (SPEC.md §2); ``"bank"`` for the
+            evaluation bank (env ``i`` always gets bank layout ``(bank_offset + i) % size``); a list
+            of discs ``(x, y, radius)`` used by every env (``[]``: an empty map); or a tensor
+            ``(num_envs, M, 3)`` of per-env layouts.
+        seed: seeds the env's own generator (the global RNG is never touched).
+        config: an :class:`~formation.config.EnvConfig` (default: SPEC.md's values).
+        device: torch device.
+        bank_offset: first bank layout, with ``obstacles="bank"``.
+        validate_actions: check action shapes and NaNs at every step (a clear error instead of a
+            silent wrong result); costs one host sync per step.
+        **overrides: any :class:`~formation.config.EnvConfig` field, e.g. ``max_steps=200``.
+
+    Example:
+        >>> env = FormationEnv("paper-3", num_envs=8, obstacles=[(0.0, 0.0, 15.0)], seed=0)
+        >>> td = env.rand_step(env.reset())
+        >>> td["next", "followers", "observation"].shape
+        torch.Size([8, 2, 29])
+    """
+
+    _batch_locked = True
+
+    def __init__(
+        self,
+        formation: Formation | str = "paper-3",
+        num_envs: int = 1,
+        obstacles: None | str | Sequence[Sequence[float]] | torch.Tensor = None,
+        seed: int | None = 0,
+        config: EnvConfig | Mapping | None = None,
+        device: torch.device | str = "cpu",
+        bank_offset: int = 0,
+        validate_actions: bool = True,
+        **overrides,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if config is None:
+            config = EnvConfig()
+        elif isinstance(config, Mapping):
+            config = EnvConfig.from_dict(config)
+        if overrides:
+            config = config.replace(**overrides)
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
+        self.config = config
+        self.formation = as_formation(formation)
+        self.validate_actions = validate_actions
+        self.num_envs = num_envs
+        self.num_vehicles = self.formation.num_vehicles
+        self.num_followers = self.formation.num_followers
+        self._setup_geometry()
+        self._setup_obstacles(obstacles, bank_offset)
+        self._make_specs()
+        self._gen = torch.Generator(device=self.device)
+        self._allocate_state()
+        self.set_seed(0 if seed is None else seed)
+
+    # ------------------------------------------------------------------ setup
+    def _setup_geometry(self) -> None:
+        cfg, dev = self.config, self.device
+        offsets = self.formation.nominal_offsets() * cfg.start_scale
+        turn = cfg.initial_heading - math.pi / 2  # offsets are for a leader heading north
+        c, s = math.cos(turn), math.sin(turn)
+        rot = torch.tensor([[c, -s], [s, c]])
+        offsets = offsets @ rot.T
+        starts = torch.tensor(cfg.leader_start) + offsets
+        bound = cfg.map_half_size - cfg.start_margin - cfg.vehicle_radius
+        lo, hi = starts.min(0).values, starts.max(0).values
+        if bool(((hi - lo) > 2 * bound).any()):
+            raise FormationError(
+                f"the formation's start spans {float((hi - lo).max()):.1f} m, more than the "
+                f"{2 * bound:.1f} m the map allows (map_half_size={cfg.map_half_size})"
+            )
+        shift = (-bound - lo).clamp_min(0) - (hi - bound).clamp_min(0)
+        self.starts = (starts + shift).to(dev)  # (n, 2) world frame
+        target = torch.tensor(cfg.target, device=dev)
+        self.target = target
+        self.initial_distance = torch.linalg.vector_norm(target - self.starts[0])
+        self.parent_index = self.formation.parent_index.to(dev)
+        self.slot_distance = self.formation.distances.to(dev)
+        self.slot_bearing = self.formation.bearings.to(dev)
+        self.half_width = torch.tensor(self.formation.half_width(), device=dev)
+        n = self.num_vehicles
+        self.max_turn_rate = torch.full((n,), cfg.follower_max_turn_rate, device=dev)
+        self.max_turn_rate[0] = cfg.leader_max_turn_rate
+        self.v_min = torch.full((n,), cfg.follower_min_speed, device=dev)
+        self.v_max = torch.full((n,), cfg.follower_max_speed, device=dev)
+        self.v_min[0] = self.v_max[0] = cfg.leader_speed
+        self.initial_speed = torch.full((n,), cfg.follower_initial_speed, device=dev)
+        self.initial_speed[0] = cfg.leader_speed
+
+    def _setup_obstacles(self, obstacles, bank_offset: int) -> None:
+        cfg, b = self.config, self.num_envs
+        self._random_layouts = obstacles is None
+        if obstacles is None:
+            layouts = explicit_layout([], cfg).expand(b, max(cfg.max_obstacles, 1), 3)
+        elif isinstance(obstacles, str):
+            if obstacles != "bank":
+                raise ValueError(
+                    f"obstacles must be None, 'bank', a list or a tensor, got {obstacles!r}"
+                )
+            bank = evaluation_bank(cfg)
+            index = (torch.arange(b) + int(bank_offset)) % bank.shape[0]
+            layouts = clear_starts(bank[index], self.starts.cpu(), self._start_clearance())
+        elif isinstance(obstacles, torch.Tensor) and obstacles.ndim == 3:
+            if obstacles.shape[0] != b or obstacles.shape[-1] != 3:
+                raise ValueError(
+                    f"per-env obstacles must have shape ({b}, M, 3), got {tuple(obstacles.shape)}"
+                )
+            layouts = torch.stack([explicit_layout(o, cfg) for o in obstacles.cpu()])
+        else:
+            layouts = explicit_layout(obstacles, cfg).expand(b, -1, -1)
+        # (B, M, 3); random layouts are drawn at the first reset
+        self.obstacles = layouts.to(self.device, torch.float32).clone()
+
+    def _start_clearance(self) -> float:
+        return self.config.vehicle_start_clearance + self.config.vehicle_radius
+
+    def _make_specs(self) -> None:
+        b, n_f, dev, cfg = self.num_envs, self.num_followers, self.device, self.config
+
+        def group(n: int, obs: int, extra: dict, terms: Sequence[str]) -> Composite:
+            return Composite(
+                observation=Unbounded((b, n, obs), device=dev),
+                position=Unbounded((b, n, 2), device=dev),
+                heading=Unbounded((b, n, 1), device=dev),
+                speed=Unbounded((b, n, 1), device=dev),
+                event=Unbounded((b, n, 1), dtype=torch.int64, device=dev),
+                reward_terms=Composite(
+                    {t: Unbounded((b, n, 1), device=dev) for t in terms}, shape=(b, n), device=dev
+                ),
+                **extra,
+                shape=(b, n),
+                device=dev,
+            )
+
+        self.full_observation_spec = Composite(
+            leader=group(1, leader_observation_size(cfg), {}, LEADER_TERMS),
+            followers=group(
+                n_f,
+                follower_observation_size(cfg),
+                {
+                    "slot": Unbounded((b, n_f, 2), device=dev),
+                    "slot_error": Unbounded((b, n_f, 1), device=dev),
+                },
+                FOLLOWER_TERMS,
+            ),
+            event=Unbounded((b, 1), dtype=torch.int64, device=dev),
+            step_count=Unbounded((b, 1), dtype=torch.int64, device=dev),
+            shape=(b,),
+            device=dev,
+        )
+        self.full_action_spec = Composite(
+            leader=Composite(action=Bounded(-1.0, 1.0, (b, 1, 1), device=dev), shape=(b, 1)),
+            followers=Composite(action=Bounded(-1.0, 1.0, (b, n_f, 2), device=dev), shape=(b, n_f)),
+            shape=(b,),
+            device=dev,
+        )
+        self.full_reward_spec = Composite(
+            leader=Composite(reward=Unbounded((b, 1, 1), device=dev), shape=(b, 1)),
+            followers=Composite(reward=Unbounded((b, n_f, 1), device=dev), shape=(b, n_f)),
+            shape=(b,),
+            device=dev,
+        )
+
+        def flags(*shape: int) -> dict:
+            return {
+                k: Categorical(2, (*shape, 1), dtype=torch.bool, device=dev)
+                for k in ("done", "terminated", "truncated")
+            }
+
+        self.full_done_spec = Composite(
+            **flags(b),
+            leader=Composite(**flags(b, 1), shape=(b, 1)),
+            followers=Composite(**flags(b, n_f), shape=(b, n_f)),
+            shape=(b,),
+            device=dev,
+        )
+
+    def _allocate_state(self) -> None:
+        b, n, dev = self.num_envs, self.num_vehicles, self.device
+        self.position = torch.zeros(b, n, 2, device=dev)
+        self.heading = torch.zeros(b, n, device=dev)
+        self.speed = torch.zeros(b, n, device=dev)
+        self.turn_rate = torch.zeros(b, n, device=dev)  # last applied omega, rad/s
+        self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
+
+    # ------------------------------------------------------------------ TorchRL hooks
+    def _set_seed(self, seed: int | None) -> None:
+        # Even seeds only: the evaluation bank uses odd ones (formation.scenario).
+        self._gen.manual_seed(2 * int(seed if seed is not None else torch.seed() % 2**62))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        mask = mask.reshape(self.num_envs)
+        self._reset_envs(mask)
+        zeros = torch.zeros(self.num_envs, self.num_vehicles, dtype=torch.int64, device=self.device)
+        return self._observe(zeros, zeros[:, 0], terms=None)
+
+    def _reset_envs(self, mask: torch.Tensor) -> None:
+        cfg = self.config
+        m = mask.view(-1, 1)
+        self.position = torch.where(m.unsqueeze(-1), self.starts, self.position)
+        self.heading = torch.where(
+            m, torch.full_like(self.heading, cfg.initial_heading), self.heading
+        )
+        self.speed = torch.where(m, self.initial_speed, self.speed)
+        self.turn_rate = torch.where(m, torch.zeros_like(self.turn_rate), self.turn_rate)
+        self.step_count = torch.where(mask, torch.zeros_like(self.step_count), self.step_count)
+        if self._random_layouts:
+            k = int(mask.sum())
+            if k:
+                new = sample_layouts(k, cfg, self._gen, self.starts[0], self.device)
+                new = clear_starts(new, self.starts, self._start_clearance())
+                self.obstacles[mask] = new
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        a_l = tensordict.get(("leader", "action"))
+        a_f = tensordict.get(("followers", "action"))
+        if self.validate_actions:
+            self._check_actions(a_l, a_f)
+        # Scale [-1, 1] actions to physical controls for all vehicles at once: (B, n).
+        frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
+        accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
+        omega = frac * self.max_turn_rate
+        accel = accel * cfg.follower_max_accel
+
+        old_pos = self.position
+        pos, heading, speed = unicycle_step(
+            old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
+        )
+        before = torch.linalg.vector_norm(self.target - old_pos[:, 0], dim=-1)
+        self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
+        self.step_count = self.step_count + 1
+
+        vehicle_event = self._collisions(old_pos, pos)  # (B, n), 0 or a collision code
+        collided = vehicle_event > 0
+        after = torch.linalg.vector_norm(self.target - pos[:, 0], dim=-1)
+        reached = (after <= cfg.target_radius) & ~collided[:, 0]
+        vehicle_event[:, 0] = torch.where(reached, Event.GOAL, vehicle_event[:, 0])
+
+        any_collision = collided.any(-1)
+        worst = torch.where(collided, vehicle_event, torch.full_like(vehicle_event, 99)).amin(-1)
+        root_event = torch.where(any_collision, worst, torch.zeros_like(worst))
+        root_event = torch.where(~any_collision & reached, Event.GOAL, root_event)
+        timeout = (self.step_count >= cfg.max_steps) & (root_event == Event.NONE)
+        root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
+
+        terms = self._reward_terms(before, after, reached, collided)
+        return self._observe(vehicle_event, root_event, terms)
+
+    # ------------------------------------------------------------------ pieces of a step
+    def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
+        for name, a, width in (("leader", a_l, 1), ("followers", a_f, 2)):
+            expected = (self.num_envs, 1 if name == "leader" else self.num_followers, width)
+            if tuple(a.shape) != expected:
+                raise ValueError(
+                    f"({name!r}, 'action') must have shape {expected} (num_envs, vehicles, "
+                    f"{'omega' if width == 1 else 'omega, a'}), got {tuple(a.shape)}"
+                )
+            if not torch.isfinite(a).all():
+                raise ValueError(f"({name!r}, 'action') contains NaN or infinite values")
+
+    def _collisions(self, old_pos: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none)."""
+        cfg = self.config
+        r = cfg.vehicle_radius
+        centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
+        reach = (radii + r).unsqueeze(1)  # (B, 1, M)
+        at_next = (torch.cdist(pos, centres) < reach).any(-1)
+        along = (segment_point_distance(old_pos, pos, centres) < reach).any(-1)
+        gap = closest_approach_distance(old_pos, pos)
+        gap = gap + torch.eye(self.num_vehicles, device=self.device) * 1e9
+        hit_vehicle = (gap < 2 * r).any(-1)
+        outside = (pos.abs() > cfg.map_half_size - r).any(-1)
+        code = torch.zeros_like(self.step_count).unsqueeze(-1).expand_as(at_next).clone()
+        for event, hit in (
+            (Event.OUT_OF_MAP, outside),
+            (Event.VEHICLE, hit_vehicle),
+            (Event.ROUTE, along),
+            (Event.OBSTACLE, at_next),
+        ):  # the last write wins: highest priority last
+            code = torch.where(hit, int(event), code)
+        return code
+
+    def _reward_terms(self, before, after, reached, collided) -> dict[str, dict[str, torch.Tensor]]:
+        cfg = self.config
+        slots = self.formation_slots()
+        error = torch.linalg.vector_norm(slots - self.position[:, 1:], dim=-1)
+        heading_error = self.heading[:, self.parent_index] - self.heading[:, 1:]
+        lead = leader_terms(before, after, reached, collided[:, 0], cfg)
+        follow = follower_terms(error, self.slot_distance, heading_error, collided[:, 1:], cfg)
+        return {
+            "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},
+            "followers": {k: v.unsqueeze(-1) for k, v in follow.items()},
+        }
+
+    def formation_slots(self) -> torch.Tensor:
+        """Followers' desired positions from the current poses, ``(B, N, 2)`` world frame, m."""
+        idx = self.parent_index
+        angle = self.heading[:, idx] + self.slot_bearing
+        offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
+        return self.position[:, idx] + self.slot_distance.unsqueeze(-1) * offset
+
+    def _observe(
+        self,
+        vehicle_event: torch.Tensor,
+        root_event: torch.Tensor,
+        terms: dict[str, dict[str, torch.Tensor]] | None,
+    ) -> TensorDictBase:
+        cfg, b, n_f = self.config, self.num_envs, self.num_followers
+        pos, heading, speed = self.position, self.heading, self.speed
+        idx = self.parent_index
+        slots = self.formation_slots()
+        slot_vec = slots - pos[:, 1:]
+        obstacle_block = obstacle_features(pos, heading, self.obstacles, cfg)
+        leader_obs = leader_observation(
+            pos[:, :1],
+            heading[:, :1],
+            self.target,
+            self.initial_distance.expand(b, 1),
+            obstacle_block[:, :1],
+            self.half_width.expand(b, 1),
+            cfg,
+        )
+        follower_obs = follower_observation(
+            slot_vec,
+            heading[:, 1:],
+            speed[:, 1:],
+            heading[:, idx],
+            speed[:, idx],
+            self.turn_rate[:, idx] / self.max_turn_rate[idx],
+            self.slot_distance,
+            obstacle_block[:, 1:],
+            neighbour_features(pos, heading, cfg),
+            cfg,
+        )
+        ended = root_event != Event.NONE
+        own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)
+        terminated = own.unsqueeze(-1)
+        truncated = ended.view(b, 1, 1) & ~terminated
+        done = terminated | truncated
+        root_terminated = terminated.any(1)
+        root_done = ended.view(b, 1)
+        is_step = terms is not None
+        if terms is None:
+            zeros_l = torch.zeros(b, 1, 1, device=self.device)
+            zeros_f = torch.zeros(b, n_f, 1, device=self.device)
+            terms = {
+                "leader": {k: zeros_l for k in LEADER_TERMS},
+                "followers": {k: zeros_f for k in FOLLOWER_TERMS},
+            }
+        out = {
+            "leader": {
+                "observation": leader_obs,
+                "position": pos[:, :1],
+                "heading": heading[:, :1, None],
+                "speed": speed[:, :1, None],
+                "event": vehicle_event[:, :1, None],
+                "reward_terms": terms["leader"],
+                "done": done[:, :1],
+                "terminated": terminated[:, :1],
+                "truncated": truncated[:, :1],
+            },
+            "followers": {
+                "observation": follower_obs,
+                "position": pos[:, 1:],
+                "heading": heading[:, 1:, None],
+                "speed": speed[:, 1:, None],
+                "slot": slots,
+                "slot_error": torch.linalg.vector_norm(slot_vec, dim=-1, keepdim=True),
+                "event": vehicle_event[:, 1:, None],
+                "reward_terms": terms["followers"],
+                "done": done[:, 1:],
+                "terminated": terminated[:, 1:],
+                "truncated": truncated[:, 1:],
+            },
+            "event": root_event.view(b, 1),
+            "step_count": self.step_count.view(b, 1),
+            "done": root_done,
+            "terminated": root_terminated,
+            "truncated": root_done & ~root_terminated,
+        }
+        if is_step:
+            out["leader"]["reward"] = sum(terms["leader"].values())
+            out["followers"]["reward"] = sum(terms["followers"].values())
+        td = TensorDict(out, batch_size=self.batch_size, device=self.device)
+        td["leader"].batch_size = torch.Size([b, 1])
+        td["followers"].batch_size = torch.Size([b, n_f])
+        return td
+
+    # ------------------------------------------------------------------ helpers
+    def state_dict_layouts(self) -> torch.Tensor:
+        """The current obstacle layouts, ``(num_envs, M, 3)`` (a copy)."""
+        return self.obstacles.clone()
+
+    def __repr__(self) -> str:
+        return (
+            f"FormationEnv({self.num_vehicles} vehicles, num_envs={self.num_envs}, "
+            f"device={self.device})"
+        )

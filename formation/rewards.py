@@ -1,0 +1,70 @@
+"""Named reward terms (SPEC.md §7) as pure functions.
+
+The env sums the terms into each group's reward and also returns every term, so that each one
+can be logged and evaluated separately.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from formation.config import EnvConfig
+
+__all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
+
+LEADER_TERMS = ("progress", "goal", "collision")
+FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
+
+
+def leader_terms(
+    distance_before: torch.Tensor,
+    distance_after: torch.Tensor,
+    reached: torch.Tensor,
+    collided: torch.Tensor,
+    config: EnvConfig,
+) -> dict[str, torch.Tensor]:
+    """Leader terms, each of the inputs' shape.
+
+    Args:
+        distance_before, distance_after: distance to the target at t and t+1, m.
+        reached: bool, the leader reached the target at t+1.
+        collided: bool, the leader's own collision (obstacle, route, vehicle, out of map).
+
+    Returns:
+        ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
+        ``collision`` = -collision_penalty on a collision.
+    """
+    step = config.leader_speed * config.dt
+    return {
+        "progress": ((distance_before - distance_after) / step).clamp(-1.0, 1.0),
+        "goal": reached.to(distance_after.dtype) * config.goal_reward,
+        "collision": collided.to(distance_after.dtype) * -config.collision_penalty,
+    }
+
+
+def follower_terms(
+    slot_error: torch.Tensor,
+    distance: torch.Tensor,
+    heading_error: torch.Tensor,
+    collided: torch.Tensor,
+    config: EnvConfig,
+) -> dict[str, torch.Tensor]:
+    """Follower terms, each of ``slot_error``'s shape.
+
+    Args:
+        slot_error: ``|p* - p|``, m.
+        distance: the slot distance d_j, m (broadcastable).
+        heading_error: ``psi_P - psi``, rad.
+        collided: bool, the follower's own collision.
+
+    Returns:
+        ``formation`` = -min(|e| / d, cap); ``heading`` = -w (1 - cos) / 2; ``in_slot`` = +bonus
+        when |e| < in_slot_radius; ``collision`` = -collision_penalty.
+    """
+    dtype = slot_error.dtype
+    return {
+        "formation": -(slot_error / distance).clamp_max(config.formation_error_cap),
+        "heading": -config.heading_weight * 0.5 * (1.0 - torch.cos(heading_error)),
+        "in_slot": (slot_error < config.in_slot_radius).to(dtype) * config.in_slot_bonus,
+        "collision": collided.to(dtype) * -config.collision_penalty,
+    }

@@ -1,0 +1,147 @@
+"""Obstacle layouts: random ones for training, the fixed evaluation bank, explicit ones.
+
+A layout is a tensor ``(..., max_obstacles, 3)`` of discs ``(x, y, radius)`` in the world frame
+(m). Unused entries are *inactive*: radius 0, centred far outside the map, so that no test ever
+sees them and no mask is needed downstream.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import torch
+
+from formation.config import EnvConfig
+
+__all__ = ["sample_layouts", "evaluation_bank", "explicit_layout", "clear_starts", "INACTIVE"]
+
+INACTIVE = 1.0e6
+"""Coordinate of inactive discs, m: far beyond any map and sensing range."""
+
+_CANDIDATES = 16  # candidate discs drawn per obstacle slot; all failing leaves the slot empty
+
+
+def _inactive(shape: Sequence[int], device: torch.device | str = "cpu") -> torch.Tensor:
+    out = torch.zeros(*shape, 3, device=device)
+    out[..., :2] = INACTIVE
+    return out
+
+
+def sample_layouts(
+    num: int,
+    config: EnvConfig,
+    generator: torch.Generator,
+    leader_start: torch.Tensor,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Draws ``num`` random layouts at once (SPEC.md §2).
+
+    Each layout has between ``min_obstacles`` and ``max_obstacles`` discs of radius
+    ``[min_obstacle_radius, max_obstacle_radius]``, centres uniform over the map, none
+    overlapping another (plus ``obstacle_gap``), none closer than ``start_clearance`` to the
+    leader's start or ``target_clearance`` to the target (surface distances). Rejection sampling
+    is vectorised over layouts; the Python loop runs over the (few) obstacle slots only.
+
+    Args:
+        num: number of layouts.
+        config: the task's parameters.
+        generator: the only source of randomness (on ``device``).
+        leader_start: ``(2,)`` the leader's start, m.
+
+    Returns:
+        ``(num, max_obstacles, 3)`` discs ``(x, y, r)``, inactive entries as described above.
+    """
+    m_max, t = config.max_obstacles, _CANDIDATES
+    layouts = _inactive((num, max(m_max, 1)), device)
+    if m_max == 0 or num == 0:
+        return layouts
+    count = torch.randint(
+        config.min_obstacles, m_max + 1, (num,), generator=generator, device=device
+    )
+    half = config.map_half_size
+    target = torch.tensor(config.target, device=device)
+    start = leader_start.to(device)
+    for k in range(m_max):
+        u = torch.rand(num, t, 3, generator=generator, device=device)
+        centre = (u[..., :2] * 2 - 1) * half
+        radius = config.min_obstacle_radius + u[..., 2] * (
+            config.max_obstacle_radius - config.min_obstacle_radius
+        )
+        ok = torch.linalg.vector_norm(centre - start, dim=-1) > config.start_clearance + radius
+        ok &= torch.linalg.vector_norm(centre - target, dim=-1) > config.target_clearance + radius
+        placed = layouts[:, :k]  # (num, k, 3)
+        gap = torch.linalg.vector_norm(centre.unsqueeze(2) - placed[:, None, :, :2], dim=-1)
+        ok &= (gap > radius.unsqueeze(2) + placed[:, None, :, 2] + config.obstacle_gap).all(-1)
+        first = torch.argmax(ok.to(torch.int8), dim=1)  # first valid candidate (0 if none)
+        pick = torch.arange(num, device=device)
+        accept = ok[pick, first] & (k < count)
+        disc = torch.cat((centre[pick, first], radius[pick, first].unsqueeze(-1)), dim=-1)
+        layouts[:, k] = torch.where(accept.unsqueeze(-1), disc, layouts[:, k])
+    return layouts
+
+
+@functools.lru_cache(maxsize=8)
+def _bank(config: EnvConfig) -> torch.Tensor:
+    start = torch.tensor(config.leader_start)
+    layouts = []
+    for i in range(config.eval_bank_size):
+        # Bank layout i comes from seed 2*i+1; training generators are seeded with even
+        # numbers (see FormationEnv._set_seed), so no training layout shares a bank seed.
+        gen = torch.Generator().manual_seed(2 * i + 1)
+        layouts.append(sample_layouts(1, config, gen, start))
+    return torch.cat(layouts)
+
+
+def evaluation_bank(config: EnvConfig | None = None) -> torch.Tensor:
+    """The fixed evaluation layouts (SPEC.md §2), the same for every policy and formation.
+
+    Layout ``i`` (``0 <= i < eval_bank_size``) is drawn alone from the seed ``2*i + 1`` with the
+    paper's leader start, whatever formation is evaluated on it.
+
+    Returns:
+        ``(eval_bank_size, max_obstacles, 3)`` a fresh copy (CPU).
+    """
+    return _bank(config or EnvConfig()).clone()
+
+
+def explicit_layout(
+    obstacles: Sequence[Sequence[float]] | torch.Tensor, config: EnvConfig
+) -> torch.Tensor:
+    """Validates a user-given layout: a list of discs ``(x, y, radius)``, m.
+
+    Returns:
+        ``(max(len, 1), 3)``; an empty list gives one inactive disc (an empty map).
+
+    Raises:
+        ValueError: a disc that is not three finite numbers, or a radius ``<= 0``.
+    """
+    data = torch.as_tensor(obstacles, dtype=torch.float32) if len(obstacles) else None
+    if data is None:
+        return _inactive((1,))
+    if data.ndim != 2 or data.shape[-1] != 3:
+        raise ValueError(
+            f"obstacles must be a list of (x, y, radius) discs, got shape {tuple(data.shape)}"
+        )
+    if not torch.isfinite(data).all():
+        raise ValueError("obstacles must be finite numbers")
+    bad = torch.nonzero(data[:, 2] <= 0).flatten()
+    if len(bad):
+        raise ValueError(f"obstacle {int(bad[0])} has radius {float(data[bad[0], 2])} <= 0")
+    return data
+
+
+def clear_starts(layouts: torch.Tensor, starts: torch.Tensor, clearance: float) -> torch.Tensor:
+    """Deactivates every disc whose surface comes within ``clearance`` of a vehicle's start.
+
+    Args:
+        layouts: ``(B, M, 3)`` discs.
+        starts: ``(n, 2)`` the vehicles' start positions, m.
+        clearance: m (the vehicle radius should be included).
+
+    Returns:
+        ``(B, M, 3)`` a new tensor.
+    """
+    gap = torch.cdist(layouts[..., :2], starts.to(layouts).expand(layouts.shape[0], -1, -1))
+    blocked = (gap < layouts[..., 2:3] + clearance).any(-1, keepdim=True)
+    return torch.where(blocked, _inactive(layouts.shape[:-1], layouts.device), layouts)

@@ -1,0 +1,63 @@
+import math
+
+import torch
+
+from formation.geometry import (
+    closest_approach_distance,
+    nearest_k,
+    segment_point_distance,
+    to_body_frame,
+)
+
+
+def seg_dist(p0, p1, c):
+    return float(
+        segment_point_distance(torch.tensor([[p0]]), torch.tensor([[p1]]), torch.tensor([[c]]))[
+            0, 0, 0
+        ]
+    )
+
+
+def test_body_frame():
+    v = torch.tensor([[0.0, 1.0]])
+    assert torch.allclose(
+        to_body_frame(v, torch.tensor([math.pi / 2])), torch.tensor([[1.0, 0.0]]), atol=1e-6
+    )
+    assert torch.allclose(to_body_frame(v, torch.tensor([0.0])), torch.tensor([[0.0, 1.0]]))
+
+
+def test_chord_crossing_a_thin_obstacle_is_detected_though_endpoints_are_clear():
+    # endpoints 2.5 m from the centre on each side, obstacle radius 1 (+ vehicle radius 1 = 2)
+    p0, p1, c = [-2.5, 0.0], [2.5, 0.0], [0.0, 0.0]
+    assert math.dist(p0, c) > 2.0 and math.dist(p1, c) > 2.0
+    assert seg_dist(p0, p1, c) < 2.0
+
+
+def test_grazing_and_touching():
+    # a segment tangent to the inflated disc: distance exactly the reach, which is not an overlap
+    assert seg_dist([-5.0, 2.0], [5.0, 2.0], [0.0, 0.0]) == 2.0
+    assert not seg_dist([-5.0, 2.0], [5.0, 2.0], [0.0, 0.0]) < 2.0
+    # a hair inside: a collision
+    assert seg_dist([-5.0, 1.999], [5.0, 1.999], [0.0, 0.0]) < 2.0
+    # the segment ends before the disc: the end point is the closest point
+    assert math.isclose(seg_dist([-5.0, 0.0], [-3.0, 0.0], [0.0, 0.0]), 3.0)
+    # zero-length segment
+    assert math.isclose(seg_dist([1.0, 1.0], [1.0, 1.0], [4.0, 5.0]), 5.0)
+
+
+def test_closest_approach_of_crossing_vehicles():
+    start = torch.tensor([[[-2.0, 0.0], [2.0, 0.0]]])
+    end = torch.tensor([[[2.0, 0.0], [-2.0, 0.0]]])  # they swap places: they met in between
+    gap = closest_approach_distance(start, end)
+    assert float(gap[0, 0, 1]) < 1e-6
+    assert float(gap[0, 0, 0]) == 0.0
+    # parallel motion keeps the gap
+    end = start + torch.tensor([0.0, 5.0])
+    assert math.isclose(float(closest_approach_distance(start, end)[0, 0, 1]), 4.0, rel_tol=1e-6)
+
+
+def test_nearest_k_orders_and_pads():
+    d = torch.tensor([[5.0, 1.0, 3.0]])
+    idx, found = nearest_k(d, 4, torch.tensor([[True, True, False]]))
+    assert idx[0, :2].tolist() == [1, 0]
+    assert found[0].tolist() == [True, True, False, False]

@@ -1,0 +1,148 @@
+import json
+import math
+
+import pytest
+import torch
+
+from formation import LEFT, RIGHT, Follower, Formation, FormationError
+
+
+def test_paper9_worked_check():
+    f = Formation.preset("paper-9")
+    offsets = f.nominal_offsets()
+    expected = {
+        "f1": (-14.14, -14.14), "f2": (14.14, -14.14), "l1": (-28.28, -28.28),
+        "l2": (28.28, -28.28), "f3": (-42.43, -42.43), "f4": (-14.14, -42.43),
+        "f5": (14.14, -42.43), "f6": (42.43, -42.43),
+    }  # fmt: skip
+    for name, xy in expected.items():
+        got = offsets[f.names.index(name)]
+        assert torch.allclose(got, torch.tensor(xy), atol=1e-2), name
+    # the same through the slot law from actual poses: everyone in its nominal slot, heading north
+    pos = offsets.unsqueeze(0)
+    heading = torch.full((1, f.num_vehicles), math.pi / 2)
+    assert torch.allclose(f.slots(pos, heading)[0], offsets[1:], atol=1e-3)
+
+
+def test_paper_presets_are_prefixes_of_paper9():
+    p9 = Formation.preset("paper-9")
+    for n in (3, 5):
+        f = Formation.preset(f"paper-{n}")
+        assert f.num_vehicles == n
+        assert f.followers == p9.followers[: n - 1]
+
+
+def test_preset_initial_positions_match_the_paper_table():
+    from formation import FormationEnv
+
+    env = FormationEnv("paper-9", num_envs=1, obstacles=[])
+    table = [(-200, -200), (-210, -210), (-190, -210), (-220, -220), (-180, -220),
+             (-230, -230), (-210, -230), (-190, -230), (-170, -230)]  # fmt: skip
+    assert torch.allclose(env.starts, torch.tensor(table, dtype=torch.float32), atol=1e-3)
+
+
+def test_recursive_pattern():
+    assert Formation.recursive(1) == Formation.preset("paper-3")
+    r2 = Formation.recursive(2)
+    p9 = Formation.preset("paper-9")
+    assert torch.equal(r2.parent_index, p9.parent_index)
+    assert torch.allclose(r2.nominal_offsets(), p9.nominal_offsets())
+    r3 = Formation.recursive(3)
+    assert r3.num_vehicles == 27 and r3.depth == 3
+    assert Formation.recursive(4).num_vehicles == 81
+    off = r3.nominal_offsets()
+    gap = torch.cdist(off, off) + torch.eye(27) * 1e9
+    assert float(gap.min()) > 19.9
+
+
+def test_arbitrary_tree_bearings_and_levels():
+    f = Formation([
+        Follower("a", "leader", 10.0, math.pi / 2),   # line abreast, left
+        Follower("b", "a", 10.0, math.pi),            # column behind a
+        Follower("c", "b", 5.0, -math.pi / 2),
+    ])  # fmt: skip
+    off = f.nominal_offsets()
+    assert torch.allclose(off[1], torch.tensor([-10.0, 0.0]), atol=1e-5)
+    assert torch.allclose(off[2], torch.tensor([-10.0, -10.0]), atol=1e-5)
+    assert torch.allclose(off[3], torch.tensor([-5.0, -10.0]), atol=1e-5)
+    assert f.levels.tolist() == [1, 2, 3]
+
+
+def test_followers_may_be_listed_before_their_parent():
+    f = Formation([Follower("b", "a", 20.0, LEFT), Follower("a", "leader", 20.0, RIGHT)])
+    assert f.names == ["leader", "b", "a"]
+    assert f.parent_index.tolist() == [2, 0]
+
+
+@pytest.mark.parametrize(
+    "followers, match",
+    [
+        ([Follower("leader", "leader", 20, LEFT)], "leader's name"),
+        (
+            [Follower("a", "leader", 20, LEFT), Follower("a", "leader", 20, RIGHT)],
+            "two vehicles are named 'a'",
+        ),
+        ([Follower("a", "ghost", 20, LEFT)], "'a': unknown parent 'ghost'"),
+        ([Follower("a", "b", 20, LEFT), Follower("b", "a", 20, RIGHT)], "cycle"),
+        ([Follower("a", "a", 20, LEFT)], "cycle"),
+        ([Follower("a", "leader", 0.0, LEFT)], "'a': slot distance must be > 0"),
+        ([Follower("a", "leader", -3.0, LEFT)], "'a': slot distance must be > 0"),
+        (
+            [Follower("a", "leader", 20, LEFT), Follower("b", "leader", 20, LEFT + 0.01)],
+            "slots of 'a' and 'b' overlap",
+        ),
+        ([], "at least one follower"),
+    ],
+)
+def test_invalid_formations_name_the_problem(followers, match):
+    with pytest.raises(FormationError, match=match):
+        Formation(followers)
+
+
+def test_unknown_preset():
+    with pytest.raises(FormationError, match="unknown formation preset 'paper-7'.*paper-9"):
+        Formation.preset("paper-7")
+
+
+def test_files_round_trip(tmp_path):
+    yaml_file = tmp_path / "f.yaml"
+    yaml_file.write_text(
+        "followers:\n"
+        "  - {name: f1, parent: leader, distance: 20, type: left}\n"
+        "  - {name: f2, parent: leader, distance: 20, type: right}\n"
+    )
+    assert Formation.from_file(yaml_file) == Formation.preset("paper-3")
+    json_file = tmp_path / "f.json"
+    json_file.write_text(json.dumps(Formation.preset("paper-9").to_dict()))
+    assert Formation.from_file(json_file) == Formation.preset("paper-9")
+
+
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        (
+            {"followers": [{"name": "f1", "parent": "leader", "distance": 20, "type": "up"}]},
+            "type must be 'left' or 'right'",
+        ),
+        (
+            {"followers": [{"name": "f1", "parent": "leader", "distance": "far", "type": "left"}]},
+            "'distance' must be a number",
+        ),
+        (
+            {"followers": [{"name": "f1", "parent": "leader", "distanse": 20, "type": "left"}]},
+            "unknown key",
+        ),
+        ({"followers": [{"name": "f1", "parent": "leader", "type": "left"}]}, "missing 'distance'"),
+        (
+            {"followers": [{"name": "f1", "parent": "nobody", "distance": 20, "type": "left"}]},
+            "unknown parent 'nobody'",
+        ),
+        ({"followers": [{"name": "f1", "parent": "leader", "distance": 20}]}, "exactly one of"),
+        ({"folowers": []}, "unknown formation key"),
+    ],
+)
+def test_invalid_files(tmp_path, data, match):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(FormationError, match=match):
+        Formation.from_file(path)
