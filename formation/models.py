@@ -1,0 +1,134 @@
+"""Actor and critic builders for the two groups (DDPG, distributed training and execution).
+
+Every network is a :class:`~torchrl.modules.MultiAgentMLP` with ``share_params=True`` and
+``centralized=False``: one network per group whose parameters do not depend on the group size,
+applied to each vehicle's local observation. A follower actor trained on 2 followers therefore
+loads unchanged into a formation of 8 or 80 (:func:`load_policy`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import MultiAgentMLP, TanhModule, ValueOperator
+
+__all__ = [
+    "NetworkConfig",
+    "make_actor",
+    "make_critic",
+    "make_policy",
+    "load_policy",
+    "load_checkpoint",
+    "GROUPS",
+]
+
+GROUPS = ("leader", "followers")
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the actor and critic MLPs (the same shape for both groups)."""
+
+    num_cells: int = 256
+    """Hidden units per layer."""
+    depth: int = 2
+    """Hidden layers."""
+    activation: str = "relu"
+    """One of tanh, relu, elu."""
+
+
+def _mlp(n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device) -> MultiAgentMLP:
+    if net.activation not in _ACTIVATIONS:
+        raise ValueError(
+            f"network activation must be one of {sorted(_ACTIVATIONS)}, got {net.activation!r}"
+        )
+    return MultiAgentMLP(
+        n_agent_inputs=n_in,
+        n_agent_outputs=n_out,
+        n_agents=n_agents,
+        centralized=False,
+        share_params=True,
+        depth=net.depth,
+        num_cells=net.num_cells,
+        activation_class=_ACTIVATIONS[net.activation],
+        device=device,
+    )
+
+
+def _sizes(env, group: str) -> tuple[int, int, int]:
+    obs = env.observation_spec[group, "observation"].shape
+    act = env.full_action_spec[group, "action"].shape
+    return obs[-1], act[-1], obs[-2]
+
+
+def make_actor(env, group: str, net: NetworkConfig | None = None) -> TensorDictSequential:
+    """Deterministic actor of one group: ``(g, "observation") -> (g, "action")`` in [-1, 1].
+
+    Args:
+        env: a :class:`~formation.FormationEnv` (or anything with the same specs).
+        group: ``"leader"`` or ``"followers"``.
+        net: network sizes.
+    """
+    net = net or NetworkConfig()
+    n_obs, n_act, n_agents = _sizes(env, group)
+    mlp = _mlp(n_obs, n_act, n_agents, net, env.device)
+    return TensorDictSequential(
+        TensorDictModule(mlp, in_keys=[(group, "observation")], out_keys=[(group, "param")]),
+        TanhModule(in_keys=[(group, "param")], out_keys=[(group, "action")], low=-1.0, high=1.0),
+    )
+
+
+def make_critic(env, group: str, net: NetworkConfig | None = None) -> ValueOperator:
+    """Decentralised critic of one group: Q(local observation, own action), per vehicle."""
+    net = net or NetworkConfig()
+    n_obs, n_act, n_agents = _sizes(env, group)
+    return ValueOperator(
+        _mlp(n_obs + n_act, 1, n_agents, net, env.device),
+        in_keys=[(group, "observation"), (group, "action")],
+        out_keys=[(group, "state_action_value")],
+    )
+
+
+def make_policy(env, net: NetworkConfig | None = None) -> TensorDictSequential:
+    """Both groups' actors in one module: a TorchRL policy for ``env``."""
+    return TensorDictSequential(*(make_actor(env, g, net) for g in GROUPS))
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Loads a recipe checkpoint with ``weights_only=True`` (no pickled code is run).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: the file is not a formation checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, Mapping) or "actors" not in ckpt or "network" not in ckpt:
+        raise ValueError(f"{path} is not a formation checkpoint (no 'actors'/'network' entries)")
+    return dict(ckpt)
+
+
+def load_policy(path_or_checkpoint: str | Path | Mapping, env) -> TensorDictSequential:
+    """The trained policy of a checkpoint, rebuilt for ``env``'s formation size.
+
+    The shared follower network's parameters do not depend on the number of followers, so the
+    same weights drive any formation.
+    """
+    ckpt = (
+        path_or_checkpoint
+        if isinstance(path_or_checkpoint, Mapping)
+        else load_checkpoint(path_or_checkpoint)
+    )
+    policy = make_policy(env, NetworkConfig(**ckpt["network"]))
+    for group, actor in zip(GROUPS, policy, strict=True):
+        actor.load_state_dict(ckpt["actors"][group])
+    return policy
