@@ -11,10 +11,15 @@ def test_paper9_worked_check():
     f = Formation.preset("paper-9")
     offsets = f.nominal_offsets()
     expected = {
-        "f1": (-14.14, -14.14), "f2": (14.14, -14.14), "l1": (-28.28, -28.28),
-        "l2": (28.28, -28.28), "f3": (-42.43, -42.43), "f4": (-14.14, -42.43),
-        "f5": (14.14, -42.43), "f6": (42.43, -42.43),
-    }  # fmt: skip
+        "f1": (-14.14, -14.14),
+        "f2": (14.14, -14.14),
+        "l1": (-28.28, -28.28),
+        "l2": (28.28, -28.28),
+        "f3": (-42.43, -42.43),
+        "f4": (-14.14, -42.43),
+        "f5": (14.14, -42.43),
+        "f6": (42.43, -42.43),
+    }
     for name, xy in expected.items():
         got = offsets[f.names.index(name)]
         assert torch.allclose(got, torch.tensor(xy), atol=1e-2), name
@@ -36,8 +41,17 @@ def test_preset_initial_positions_match_the_paper_table():
     from formation import FormationEnv
 
     env = FormationEnv("paper-9", num_envs=1, obstacles=[])
-    table = [(-200, -200), (-210, -210), (-190, -210), (-220, -220), (-180, -220),
-             (-230, -230), (-210, -230), (-190, -230), (-170, -230)]  # fmt: skip
+    table = [
+        (-200, -200),
+        (-210, -210),
+        (-190, -210),
+        (-220, -220),
+        (-180, -220),
+        (-230, -230),
+        (-210, -230),
+        (-190, -230),
+        (-170, -230),
+    ]
     assert torch.allclose(env.starts, torch.tensor(table, dtype=torch.float32), atol=1e-3)
 
 
@@ -56,11 +70,13 @@ def test_recursive_pattern():
 
 
 def test_arbitrary_tree_bearings_and_levels():
-    f = Formation([
-        Follower("a", "leader", 10.0, math.pi / 2),   # line abreast, left
-        Follower("b", "a", 10.0, math.pi),            # column behind a
-        Follower("c", "b", 5.0, -math.pi / 2),
-    ])  # fmt: skip
+    f = Formation(
+        [
+            Follower("a", "leader", 10.0, math.pi / 2),  # line abreast, left
+            Follower("b", "a", 10.0, math.pi),  # column behind a
+            Follower("c", "b", 5.0, -math.pi / 2),
+        ]
+    )
     off = f.nominal_offsets()
     assert torch.allclose(off[1], torch.tensor([-10.0, 0.0]), atol=1e-5)
     assert torch.allclose(off[2], torch.tensor([-10.0, -10.0]), atol=1e-5)

@@ -1,0 +1,216 @@
+"""The training run's report: curves, the evaluation table, trajectory plots and animations.
+
+Everything is written under the run folder; ``report.md`` links it together.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from formation.evaluate import evaluate, to_markdown  # noqa: E402
+from formation.models import load_checkpoint  # noqa: E402
+from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
+
+__all__ = ["write_report", "plot_learning_curves", "plot_success_curve", "first_reaching"]
+
+
+def _series(history: Sequence[Mapping], key: str) -> tuple[list[float], list[float]]:
+    xs, ys = [], []
+    for row in history:
+        value = row.get(key)
+        if value is not None and not (isinstance(value, float) and math.isnan(value)):
+            xs.append(row["frames"])
+            ys.append(value)
+    return xs, ys
+
+
+def _smooth(ys: list[float], window: int = 10) -> list[float]:
+    out, acc = [], []
+    for y in ys:
+        acc.append(y)
+        if len(acc) > window:
+            acc.pop(0)
+        out.append(sum(acc) / len(acc))
+    return out
+
+
+def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
+    """Per-group returns, per-group reward terms, success rate and losses against frames."""
+    keys = sorted({k for row in history for k in row})
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    leader_terms = ("progress", "goal", "collision")
+    follower_terms = ("formation", "heading", "in_slot", "collision")
+
+    def terms(group: str, names: Sequence[str]) -> list[str]:
+        return [k for k in keys if k.startswith(f"train/{group}/") and k.split("/")[-1] in names]
+
+    panels = [
+        ("episode return (training, with noise)", [k for k in keys if k.endswith("/return")]),
+        ("leader reward terms (per step)", terms("leader", leader_terms)),
+        ("follower reward terms (per step)", terms("followers", follower_terms)),
+        ("success rate", ["train/success", "eval/success"]),
+        ("critic loss", [k for k in keys if k.startswith("loss/") and k.endswith("/value")]),
+        ("actor loss", [k for k in keys if k.startswith("loss/") and k.endswith("/actor")]),
+    ]
+    for ax, (title, names) in zip(axes.flat, panels, strict=True):
+        for name in names:
+            xs, ys = _series(history, name)
+            if not xs:
+                continue
+            smooth = name != "eval/success"
+            ax.plot(xs, _smooth(ys) if smooth else ys, label=name, marker=None if smooth else "o")
+        ax.set_title(title)
+        ax.set_xlabel("frames (env steps)")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def first_reaching(evals: Sequence[Mapping], level: float) -> Mapping | None:
+    """The first periodic evaluation whose success rate reached ``level``, if any."""
+    return next((e for e in evals if e["success"] >= level), None)
+
+
+def plot_success_curve(evals: Sequence[Mapping], path: str | Path, level: float = 0.9) -> Path:
+    """Deterministic-policy success on the training formation against frames and wall clock."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    frames = [e["frames"] for e in evals]
+    times = [e["time_s"] for e in evals]
+    success = [e["success"] for e in evals]
+    for ax, xs, label in ((a, frames, "frames (env steps)"), (b, times, "wall clock (s)")):
+        ax.plot(xs, success, marker="o")
+        ax.axhline(level, color="grey", ls="--", lw=1)
+        ax.set_xlabel(label)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    hit = first_reaching(evals, level)
+    title = (
+        f"{level:.0%} reached after {hit['frames']} frames, {hit['time_s']:.0f} s"
+        if hit
+        else f"{level:.0%} not reached"
+    )
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    out: str | Path,
+    checkpoint: str | Path,
+    cfg,
+    history: Sequence[Mapping],
+    evals: Sequence[Mapping],
+) -> Path:
+    """Evaluates the checkpoint (and the classical controller) and writes ``out/report.md``.
+
+    Args:
+        out: the run folder.
+        checkpoint: the trained checkpoint.
+        cfg: the recipe config (``eval`` section used: formations, num_layouts,
+            compare_classical, render; ``device``).
+        history: one mapping per training iteration (``frames`` and logged scalars).
+        evals: the periodic evaluations ``{"frames", "time_s", "success"}``.
+
+    Returns:
+        The path of ``report.md``.
+    """
+    out = Path(out)
+    (out / "history.json").write_text(json.dumps(list(history)))
+    (out / "evals.json").write_text(json.dumps(list(evals), indent=1))
+    lines = ["# Training report", "", f"Checkpoint: `{Path(checkpoint).name}`", ""]
+    timing_file = out / "timing.json"
+    if timing_file.exists():
+        timing = json.loads(timing_file.read_text())
+        lines += [
+            f"Training: {timing['train_time_s']:.0f} s, {timing['frames_per_s']:.0f} collected "
+            f"frames/s, {timing['updates_per_s']:.1f} gradient updates/s (all groups).",
+            "",
+        ]
+    if history:
+        plot_learning_curves(history, out / "learning_curves.png")
+        lines += ["## Learning curves", "", "![learning curves](learning_curves.png)", ""]
+    if evals:
+        plot_success_curve(evals, out / "success_curve.png")
+        hit = first_reaching(evals, 0.9)
+        lines += [
+            "## Success on the training formation during training",
+            "",
+            (
+                f"90% success first measured after {hit['frames']} frames and "
+                f"{hit['time_s']:.0f} s of training."
+                if hit
+                else "90% success was not reached during training."
+            ),
+            "",
+            "![success curve](success_curve.png)",
+            "",
+        ]
+
+    env_config = load_checkpoint(checkpoint).get("env_config")  # evaluate in the training physics
+    results = []
+    for name in cfg.eval.formations:
+        results.append(
+            evaluate(
+                str(checkpoint),
+                name,
+                config=env_config,
+                num_layouts=cfg.eval.num_layouts,
+                device=cfg.device,
+                formation_name=name,
+                policy_name="ddpg",
+            )
+        )
+        if cfg.eval.compare_classical:
+            results.append(
+                evaluate(
+                    "classical",
+                    name,
+                    config=env_config,
+                    num_layouts=cfg.eval.num_layouts,
+                    device=cfg.device,
+                    formation_name=name,
+                    policy_name="classical",
+                )
+            )
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    table = to_markdown(results)
+    (out / "results.md").write_text(table)
+    lines += ["## Evaluation on the bank (deterministic policy)", "", table, ""]
+
+    if cfg.eval.render:
+        lines += ["## One episode per formation (bank layout 0)", ""]
+        for name in cfg.eval.formations:
+            episode = record_episode(
+                str(checkpoint), {"formation": name, "config": env_config}, layout=0
+            )
+            stem = name.replace("/", "_").replace(".", "_")
+            plot_trajectories(episode, out / f"{stem}_trajectory.png", title=f"ddpg on {name}")
+            animate(episode, out / f"{stem}.gif")
+            lines += [
+                f"### {name}",
+                "",
+                f"![{name}]({stem}_trajectory.png)",
+                "",
+                f"[animation]({stem}.gif)",
+                "",
+            ]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report

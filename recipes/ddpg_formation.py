@@ -1,0 +1,358 @@
+"""DDPG for distributed, scalable leader-follower formations, on TorchRL.
+
+    python recipes/ddpg_formation.py                      # train on paper-3, evaluate 3/5/9/27
+    python recipes/ddpg_formation.py collector.total_frames=64000 eval.render=false
+    python recipes/ddpg_formation.py checkpoint.resume=outputs/<run>/checkpoint.pt
+
+Every vehicle acts on its own local observation; the leader group and the follower group each
+have one actor and one critic (``MultiAgentMLP``, ``share_params=True``, ``centralized=False``),
+so the follower policy learned on ``paper-3`` drives formations of any size. One ``DDPGLoss``,
+``SoftUpdate``, Adam pair and replay buffer per group. Every hyper-parameter is in
+``ddpg_formation.yaml``; the run's report is written under ``outputs/<run>/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.envs import RewardSum, TransformedEnv
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.record.loggers import get_logger
+
+from formation import EnvConfig, Event, FormationEnv
+from formation.checkpoint import save_atomic
+from formation.models import GROUPS, NetworkConfig, load_checkpoint, make_actor, make_critic
+from formation.recipe_config import register_schema
+from formation.tree import as_formation
+
+register_schema()
+
+
+# ----------------------------------------------------------------------------- setup helpers
+def check_config(cfg: DictConfig) -> None:
+    """Checks the values the schema's types cannot, before anything is built."""
+    choices = {
+        "network.activation": (cfg.network.activation, ("tanh", "relu", "elu")),
+        "logger.backend": (cfg.logger.backend, ("csv", "wandb", "none")),
+        "logger.wandb_mode": (cfg.logger.wandb_mode, ("offline", "online", "disabled")),
+    }
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ValueError(f"{key} must be one of {allowed}, got {value!r}")
+    positive = {
+        "env.num_envs": cfg.env.num_envs,
+        "collector.frames_per_batch": cfg.collector.frames_per_batch,
+        "collector.total_frames": cfg.collector.total_frames,
+        "buffer.memory_size": cfg.buffer.memory_size,
+        "buffer.batch_size": cfg.buffer.batch_size,
+        "optim.updates_per_batch": cfg.optim.updates_per_batch,
+    }
+    for key, value in positive.items():
+        if value <= 0:
+            raise ValueError(f"{key} must be > 0, got {value}")
+    if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
+        raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
+    EnvConfig().replace(**OmegaConf.to_container(cfg.env.overrides))  # names a mistyped key
+    as_formation(cfg.env.formation)
+    for name in cfg.eval.formations:
+        as_formation(name)
+
+
+def run_dir(cfg: DictConfig) -> Path:
+    if cfg.output_dir:
+        return Path(cfg.output_dir)
+    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
+    return Path("outputs") / f"{stamp}_{cfg.logger.exp_name}"
+
+
+def make_env(cfg: DictConfig, num_envs: int, seed: int) -> TransformedEnv:
+    env = FormationEnv(
+        formation=cfg.env.formation,
+        num_envs=num_envs,
+        seed=seed,
+        device=cfg.device,
+        **OmegaConf.to_container(cfg.env.overrides),
+    )
+    # (g, "episode_reward"): the running return of each vehicle, for the learning curves.
+    return TransformedEnv(
+        env,
+        RewardSum(in_keys=[(g, "reward") for g in GROUPS], reset_keys=["_reset"] * len(GROUPS)),
+    )
+
+
+def make_logger(cfg: DictConfig, out: Path):
+    if cfg.logger.backend == "none":
+        return None
+    kwargs = {}
+    if cfg.logger.backend == "wandb":
+        kwargs["wandb_kwargs"] = {
+            "project": cfg.logger.project,
+            "mode": cfg.logger.wandb_mode,
+            "dir": str(out),
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        }
+    return get_logger(cfg.logger.backend, str(out / "logs"), cfg.logger.exp_name, **kwargs)
+
+
+def group_batch(batch, group: str):
+    """The transitions one group's loss needs, flattened over envs, time and nothing else."""
+    keys = [(group, "observation"), (group, "action")] + [
+        ("next", group, k) for k in ("observation", "reward", "done", "terminated")
+    ]
+    return batch.select(*keys).reshape(-1)
+
+
+def evaluate_policy(policy, formation, cfg: DictConfig, num_layouts: int) -> dict:
+    from formation.evaluate import evaluate
+
+    return evaluate(
+        policy,
+        formation,
+        config=FormationEnv(
+            formation, num_envs=1, **OmegaConf.to_container(cfg.env.overrides)
+        ).config,
+        num_layouts=num_layouts,
+        device=cfg.device,
+    )
+
+
+# ----------------------------------------------------------------------------- the recipe
+@hydra.main(version_base="1.3", config_path=".", config_name="ddpg_formation")
+def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
+    check_config(cfg)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, out / "config.yaml")
+
+    # Environment: num_envs formations of the training formation, stepped as one batch.
+    env = make_env(cfg, cfg.env.num_envs, cfg.seed)
+    base_env = env.base_env
+    net = NetworkConfig(**OmegaConf.to_container(cfg.network))
+
+    # Per group: a deterministic actor, its exploration noise, a critic, a DDPG loss.
+    iterations = math.ceil(cfg.collector.total_frames / cfg.collector.frames_per_batch)
+    actors = {g: make_actor(base_env, g, net) for g in GROUPS}
+    critics = {g: make_critic(base_env, g, net) for g in GROUPS}
+    noise = {
+        g: AdditiveGaussianModule(
+            spec=base_env.full_action_spec_unbatched[g, "action"],
+            sigma_init=cfg.exploration.sigma_init,
+            sigma_end=cfg.exploration.sigma_end,
+            annealing_num_steps=max(1, int(cfg.exploration.annealing_fraction * iterations)),
+            action_key=(g, "action"),
+            device=cfg.device,
+        )
+        for g in GROUPS
+    }
+    policy = TensorDictSequential(*(actors[g] for g in GROUPS))
+    explore = TensorDictSequential(*(TensorDictSequential(actors[g], noise[g]) for g in GROUPS))
+    with torch.no_grad():  # materialise every network once on a real TensorDict
+        explore(env.reset())
+
+    losses, updaters, optims = {}, {}, {}
+    for g in GROUPS:
+        loss = DDPGLoss(actors[g], critics[g], delay_actor=True, delay_value=True)
+        loss.set_keys(
+            state_action_value=(g, "state_action_value"),
+            reward=(g, "reward"),
+            done=(g, "done"),
+            terminated=(g, "terminated"),
+            priority=(g, "td_error"),
+        )
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+        losses[g] = loss
+        updaters[g] = SoftUpdate(loss, tau=cfg.loss.tau)
+        optims[g] = {
+            "loss_actor": torch.optim.Adam(
+                loss.actor_network_params.flatten_keys().values(),
+                lr=cfg.optim.actor_lr,
+                weight_decay=cfg.optim.weight_decay,
+            ),
+            "loss_value": torch.optim.Adam(
+                loss.value_network_params.flatten_keys().values(),
+                lr=cfg.optim.critic_lr,
+                weight_decay=cfg.optim.weight_decay,
+            ),
+        }
+    buffers = {
+        g: TensorDictReplayBuffer(
+            storage=LazyTensorStorage(cfg.buffer.memory_size, device=cfg.device),
+            sampler=RandomSampler(),
+            batch_size=cfg.buffer.batch_size,
+        )
+        for g in GROUPS
+    }
+
+    # Resume: networks, targets, optimisers, noise, counters and RNG states.
+    frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
+    if cfg.checkpoint.resume:
+        ckpt = load_checkpoint(cfg.checkpoint.resume)
+        for g in GROUPS:
+            losses[g].load_state_dict(ckpt["losses"][g])
+            for name, opt in optims[g].items():
+                opt.load_state_dict(ckpt["optimizers"][g][name])
+            noise[g].sigma.copy_(ckpt["sigma"][g])
+        frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
+        train_time = ckpt["counters"]["train_time_s"]
+        history, evals = ckpt["history"], ckpt["evals"]
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        base_env._gen.set_state(ckpt["rng"]["env"])
+
+    def checkpoint(path: Path) -> Path:
+        return save_atomic(
+            {
+                "format": "formation-ddpg/1",
+                "config": OmegaConf.to_container(cfg, resolve=True),
+                "formation": base_env.formation.to_dict(),
+                "env_config": base_env.config.to_dict(),
+                "network": OmegaConf.to_container(cfg.network),
+                "actors": {g: actors[g].state_dict() for g in GROUPS},
+                "losses": {g: losses[g].state_dict() for g in GROUPS},
+                "optimizers": {
+                    g: {k: o.state_dict() for k, o in optims[g].items()} for g in GROUPS
+                },
+                "sigma": {g: noise[g].sigma.detach().clone() for g in GROUPS},
+                "counters": {"frames": frames, "iteration": iteration, "train_time_s": train_time},
+                "history": history,
+                "evals": evals,
+                "rng": {"torch": torch.get_rng_state(), "env": base_env._gen.get_state()},
+            },
+            path,
+        )
+
+    remaining = cfg.collector.total_frames - frames
+    logger = make_logger(cfg, out)
+    progress = None
+    if cfg.logger.progress_bar and remaining > 0:
+        from tqdm import tqdm
+
+        progress = tqdm(total=cfg.collector.total_frames, initial=frames, unit="frames")
+
+    next_eval = (
+        (frames // cfg.eval.interval_frames + 1) * cfg.eval.interval_frames
+        if cfg.eval.interval_frames
+        else None
+    )
+    next_ckpt = (
+        (frames // cfg.checkpoint.interval_frames + 1) * cfg.checkpoint.interval_frames
+        if cfg.checkpoint.interval_frames
+        else None
+    )
+    if remaining > 0:
+        collector = Collector(
+            env,
+            explore,
+            frames_per_batch=cfg.collector.frames_per_batch,
+            total_frames=remaining,
+            init_random_frames=max(0, cfg.collector.init_random_frames - frames),
+            device=cfg.device,
+            auto_register_policy_transforms=False,
+        )
+        start = time.perf_counter() - train_time
+        t_updates = 0.0
+        for batch in collector:
+            iteration += 1
+            frames += batch.numel()
+            row = {"frames": frames, "iteration": iteration}
+
+            # Learning curves: per-step reward terms and finished episodes' returns.
+            nxt = batch["next"]
+            done = nxt["done"].squeeze(-1)
+            for g in GROUPS:
+                for term, value in nxt[g, "reward_terms"].items():
+                    row[f"train/{g}/{term}"] = float(value.mean())
+                if done.any():
+                    row[f"train/{g}/return"] = float(nxt[g, "episode_reward"][done].mean())
+            if done.any():
+                row["train/success"] = float(
+                    (nxt["event"].squeeze(-1)[done] == Event.GOAL).float().mean()
+                )
+                row["train/episodes"] = int(done.sum())
+
+            t0 = time.perf_counter()
+            for g in GROUPS:
+                buffers[g].extend(group_batch(batch, g))
+                if frames < cfg.collector.init_random_frames:
+                    continue
+                for _ in range(cfg.optim.updates_per_batch):
+                    values = losses[g](buffers[g].sample())
+                    for name, opt in optims[g].items():
+                        values[name].backward()
+                        if cfg.optim.max_grad_norm > 0:
+                            torch.nn.utils.clip_grad_norm_(
+                                opt.param_groups[0]["params"], cfg.optim.max_grad_norm
+                            )
+                        opt.step()
+                        opt.zero_grad()
+                    updaters[g].step()
+                row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
+                row[f"loss/{g}/value"] = float(values["loss_value"].detach())
+                noise[g].step(1)
+                row[f"train/{g}/sigma"] = float(noise[g].sigma)
+            t_updates += time.perf_counter() - t0
+            collector.update_policy_weights_()
+            train_time = time.perf_counter() - start
+            row["time_s"] = train_time
+
+            if next_eval is not None and frames >= next_eval:
+                next_eval += cfg.eval.interval_frames
+                result = evaluate_policy(
+                    policy, base_env.formation, cfg, cfg.eval.num_layouts_during_training
+                )
+                evals.append(
+                    {"frames": frames, "time_s": train_time, "success": result["success_rate"]}
+                )
+                row["eval/success"] = result["success_rate"]
+            history.append(row)
+            if logger is not None:
+                for key, value in row.items():
+                    if key not in ("frames", "iteration"):
+                        logger.log_scalar(key, value, step=frames)
+            if progress is not None:
+                progress.update(batch.numel())
+                progress.set_postfix(
+                    ret=f"{row.get('train/leader/return', float('nan')):.1f}",
+                    succ=f"{row.get('train/success', float('nan')):.2f}",
+                    eval=f"{evals[-1]['success']:.2f}" if evals else "-",
+                )
+            if next_ckpt is not None and frames >= next_ckpt:
+                next_ckpt += cfg.checkpoint.interval_frames
+                checkpoint(out / "checkpoint.pt")
+            if cfg.train.time_budget_s and train_time >= cfg.train.time_budget_s:
+                break
+        collector.shutdown()
+        if progress is not None:
+            progress.close()
+        timing = {
+            "train_time_s": train_time,
+            "frames_per_s": frames / max(train_time, 1e-9),
+            "updates_per_s": iteration
+            * cfg.optim.updates_per_batch
+            * len(GROUPS)
+            / max(t_updates, 1e-9),
+        }
+        (out / "timing.json").write_text(json.dumps(timing, indent=2))
+    ckpt_path = checkpoint(out / "checkpoint.pt")
+
+    # Report: the trained policy and the classical controller on the evaluation bank.
+    from formation.report import write_report
+
+    report = write_report(out, ckpt_path, cfg, history, evals)
+    print(f"report: {report}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+# DDPG for distributed, scalable leader-follower formations (Huang et al., Aerospace 2023).
+# Every hyper-parameter of recipes/ddpg_formation.py lives here; the typed schema is
+# formation/recipe_config.py (a mistyped key or a wrong type fails at start).
+defaults:
+  - recipe_schema
+  - _self_
+
+seed: 0                      # seeds torch (networks, noise, sampling) and the env's own generator
+device: cpu                  # torch device for env, networks and buffers
+threads: 0                   # torch intra-op threads (0: torch's default)
+output_dir: null             # run folder; null: outputs/<date>_<time>_<exp_name>
+
+env:
+  formation: paper-3         # training formation: a preset name or a YAML/JSON formation file
+  num_envs: 64               # formations simulated in parallel
+  overrides: {}              # formation.EnvConfig fields; add one with +env.overrides.max_steps=300
+
+collector:
+  frames_per_batch: 640      # env steps per iteration, all formations together
+  total_frames: 768000       # env steps of training
+  init_random_frames: 6400   # first env steps taken with uniform random actions
+
+buffer:
+  memory_size: 100000        # transitions kept per group [paper]
+  batch_size: 256            # transitions per gradient step [paper]
+
+optim:
+  actor_lr: 0.001            # [paper]
+  critic_lr: 0.002           # [paper]
+  updates_per_batch: 16      # gradient steps per group per iteration
+  max_grad_norm: 1.0         # gradient clipping (0: off)
+  weight_decay: 0.0          # Adam weight decay
+
+loss:
+  gamma: 0.95                # discount, TD(0) [paper]
+  tau: 0.005                 # soft target update [paper]
+
+network:
+  num_cells: 256             # hidden units per layer, actors and critics
+  depth: 2                   # hidden layers
+  activation: relu           # tanh | relu | elu
+
+exploration:
+  sigma_init: 0.5            # Gaussian action noise at the start (actions in [-1, 1])
+  sigma_end: 0.05            # noise after annealing
+  annealing_fraction: 0.6    # share of the iterations over which sigma falls linearly
+
+train:
+  time_budget_s: 0.0         # stop collecting after this many seconds of training (0: no limit)
+
+eval:
+  interval_frames: 96000     # evaluate the deterministic policy every this many env steps (0: never)
+  num_layouts_during_training: 50   # bank layouts used by those evaluations (paper-3)
+  formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
+  num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
+  compare_classical: true    # add the classical controller's rows to the report
+  render: true               # a trajectory plot and an animation per formation
+
+logger:
+  backend: csv               # csv | wandb | none
+  project: formation         # wandb project
+  exp_name: ddpg_formation   # run name
+  wandb_mode: offline        # offline | online | disabled (offline never needs a network)
+  progress_bar: true         # tqdm bar with live return and success rate
+
+checkpoint:
+  interval_frames: 96000     # write <run>/checkpoint.pt every this many env steps (0: only at the end)
+  resume: null               # path of a checkpoint to continue from
+
+hydra:
+  run:
+    dir: outputs/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  output_subdir: null
+  job:
+    chdir: false

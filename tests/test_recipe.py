@@ -1,0 +1,165 @@
+"""Smoke tests of recipes/ddpg_formation.py, run as a user would, with tiny settings."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "ddpg_formation.py"
+
+TINY = [
+    "env.num_envs=4",
+    "+env.overrides.max_steps=25",
+    "collector.frames_per_batch=40",
+    "collector.init_random_frames=40",
+    "buffer.batch_size=32",
+    "optim.updates_per_batch=2",
+    "network.num_cells=16",
+    "eval.num_layouts=2",
+    "eval.num_layouts_during_training=2",
+    "eval.formations=[paper-3]",
+    "logger.progress_bar=false",
+    "threads=1",
+]
+
+
+def run(*overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONHASHSEED="0")
+    proc = subprocess.run(
+        [sys.executable, str(RECIPE), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
+    out = tmp_path / "run"
+    run(
+        *TINY,
+        f"output_dir={out}",
+        "collector.total_frames=160",
+        "eval.interval_frames=80",
+        "checkpoint.interval_frames=80",
+        "eval.render=true",
+        "eval.formations=[paper-3,paper-5]",
+    )
+    for name in (
+        "checkpoint.pt",
+        "report.md",
+        "results.json",
+        "learning_curves.png",
+        "success_curve.png",
+        "paper-3_trajectory.png",
+        "paper-3.gif",
+        "timing.json",
+    ):
+        assert (out / name).is_file(), name
+    assert list((out / "logs").rglob("*.csv")), "csv logger wrote nothing"
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["counters"]["frames"] == 160
+    assert len(ckpt["evals"]) == 2
+    results = json.loads((out / "results.json").read_text())
+    assert {(r["policy"], r["formation"]) for r in results} == {
+        ("ddpg", "paper-3"),
+        ("classical", "paper-3"),
+        ("ddpg", "paper-5"),
+        ("classical", "paper-5"),
+    }
+
+    # resume continues from the checkpoint's counters, into a new folder
+    resumed = tmp_path / "resumed"
+    run(
+        *TINY,
+        f"output_dir={resumed}",
+        "collector.total_frames=240",
+        f"checkpoint.resume={out / 'checkpoint.pt'}",
+        "eval.interval_frames=0",
+        "eval.render=false",
+        "eval.compare_classical=false",
+    )
+    again = torch.load(resumed / "checkpoint.pt", weights_only=True)
+    assert again["counters"]["frames"] == 240
+    assert again["counters"]["iteration"] == ckpt["counters"]["iteration"] + 2
+    assert len(again["history"]) == len(ckpt["history"]) + 2
+    # the resumed run changed the weights
+    w0 = ckpt["actors"]["followers"]
+    w1 = again["actors"]["followers"]
+    assert any(not torch.equal(w0[k], w1[k]) for k in w0)
+
+    # the checkpoint drives paper-9 zero-shot through the evaluation CLI
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formation.evaluate",
+            "--checkpoint",
+            str(out / "checkpoint.pt"),
+            "--formation",
+            "paper-9",
+            "--num-layouts",
+            "2",
+            "--out",
+            str(tmp_path / "p9.json"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    p9 = json.loads((tmp_path / "p9.json").read_text())
+    p9 = p9[0] if isinstance(p9, list) else p9
+    assert p9["num_vehicles"] == 9
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("optim.actor_lrr=0.1", "Key 'actor_lrr' not in 'OptimSection'"),
+        ("optim.actor_lr=fast", "could not be converted to Float"),
+        ("collector.total_frames=1.5", "could not be converted to Integer"),
+        ("network.activation=sigmoid", "network.activation must be one of"),
+        ("+env.overrides.max_step=10", "unknown EnvConfig key(s) ['max_step']"),
+        ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
+    ],
+)
+def test_bad_config_fails_before_training(override, message, tmp_path):
+    proc = run(override, f"output_dir={tmp_path / 'x'}", check=False)
+    assert proc.returncode != 0
+    assert message in proc.stdout + proc.stderr
+    assert not (tmp_path / "x" / "checkpoint.pt").exists()
+
+
+def test_same_seed_same_losses(tmp_path):
+    common = [
+        *TINY,
+        "collector.total_frames=120",
+        "eval.interval_frames=0",
+        "eval.formations=[]",
+        "eval.render=false",
+        "checkpoint.interval_frames=0",
+        "logger.backend=none",
+    ]
+    histories = []
+    for name in ("a", "b"):
+        run(*common, f"output_dir={tmp_path / name}")
+        ckpt = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+        histories.append(
+            [{k: v for k, v in r.items() if k.startswith("loss/")} for r in ckpt["history"]]
+        )
+    assert histories[0] == histories[1]
+    assert any(histories[0])  # losses were logged at all
+    run(*common, f"output_dir={tmp_path / 'c'}", "seed=1")
+    other = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["history"]
+    assert [{k: v for k, v in r.items() if k.startswith("loss/")} for r in other] != histories[0]
