@@ -1,0 +1,280 @@
+import json
+import math
+import os
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+
+from formation import EnvConfig, Formation, FormationEnv
+from formation.evaluate import END_KINDS, evaluate, main, resolve_policy, to_markdown
+
+torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHRINK_ERROR = 1 - 1 / math.sqrt(2)  # slot error / d of a follower at its start offset
+
+
+class ConstantPolicy:
+    """A deterministic stand-in policy: the same action for every vehicle at every step."""
+
+    def __init__(self, leader: float = 0.0, followers: tuple[float, float] = (0.0, 0.0)):
+        self.leader, self.followers = float(leader), torch.tensor(followers)
+
+    def __call__(self, td):
+        b, n = td.batch_size[0], td["followers", "position"].shape[-2]
+        td.set(("leader", "action"), torch.full((b, 1, 1), self.leader))
+        td.set(("followers", "action"), self.followers.expand(b, n, 2).clone())
+        return td
+
+
+def check_consistent(r: dict) -> None:
+    """Invariants every result must satisfy."""
+    json.dumps(r, allow_nan=False)  # JSON-serialisable, no NaN
+    assert r["finished_rate"] == 1.0
+    assert set(r["end_rates"]) == set(END_KINDS)
+    assert sum(r["end_rates"].values()) == pytest.approx(1.0)
+    assert r["success_rate"] == pytest.approx(r["end_rates"]["goal"])
+    for g in ("leader", "followers"):
+        assert r["returns"][g] == pytest.approx(sum(r["reward_terms"][g].values()), abs=1e-3)
+    overall = r["formation_error"]["overall"]
+    for k in ("mean_m", "max_m", "mean_rel", "max_rel", "worst_m", "worst_rel"):
+        assert overall[k] is not None and overall[k] >= 0
+    assert overall["mean_m"] <= overall["max_m"] + 1e-6 <= overall["worst_m"] + 2e-6
+    if "episodes" in r:
+        ep = r["episodes"]
+        assert len(ep["event"]) == r["num_layouts"]
+        assert sum(ep["success"]) / r["num_layouts"] == pytest.approx(r["success_rate"])
+        for kind, rate in r["end_rates"].items():
+            assert ep["event"].count(kind) / r["num_layouts"] == pytest.approx(rate)
+
+
+def test_straight_run_gives_the_exact_constant_error():
+    # Every vehicle drives straight at 10 m/s: each follower keeps its start offset, whose slot
+    # error is exactly (1 - 1/sqrt(2)) d at every step, at every level.
+    r = evaluate(
+        ConstantPolicy(),
+        "paper-9",
+        config=EnvConfig(max_steps=60),
+        num_layouts=4,
+        return_episodes=True,
+    )
+    check_consistent(r)
+    assert r["formation"] == "paper-9" and r["num_vehicles"] == 9 and r["num_layouts"] == 4
+    assert r["levels"] == [1, 1, 1, 1, 2, 2, 2, 2]
+    fe = r["formation_error"]
+    assert set(fe["levels"]) == {"1", "2"}
+    assert set(fe["followers"]) == {"f1", "f2", "l1", "l2", "f3", "f4", "f5", "f6"}
+    for stats in (fe["overall"], *fe["levels"].values(), *fe["followers"].values()):
+        for k in ("mean_rel", "max_rel", "worst_rel"):
+            assert stats[k] == pytest.approx(SHRINK_ERROR, abs=1e-3)
+        if fe["settled_episodes"]:
+            assert stats["settled_rel"] == pytest.approx(SHRINK_ERROR, abs=1e-3)
+    assert fe["followers"]["l1"]["mean_m"] == pytest.approx(40 * SHRINK_ERROR, abs=0.01)
+    assert fe["followers"]["f3"]["mean_m"] == pytest.approx(20 * SHRINK_ERROR, abs=0.01)
+    assert r["success_rate"] == 0.0  # 60 steps cannot reach the target
+    assert r["time_to_target_s"] is None and r["path_ratio"] is None
+    ep = r["episodes"]
+    for length, path, event in zip(
+        ep["length_steps"], ep["path_length_m"], ep["event"], strict=True
+    ):
+        assert path == pytest.approx(5.0 * length, rel=1e-4)  # 10 m/s x 0.5 s, straight
+        assert (length == 60) == (event == "time_limit")
+    mean_length = sum(ep["length_steps"]) / 4
+    assert r["episode_length_s"] == pytest.approx(0.5 * mean_length)
+    assert r["reward_terms"]["followers"]["formation"] == pytest.approx(
+        -SHRINK_ERROR * mean_length, rel=1e-3
+    )
+    assert r["reward_terms"]["followers"]["heading"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_followers_that_ignore_a_turning_leader_get_growing_errors():
+    r = evaluate(
+        ConstantPolicy(leader=-0.5), "paper-5", config=EnvConfig(max_steps=60), num_layouts=4
+    )
+    check_consistent(r)
+    overall = r["formation_error"]["overall"]
+    assert overall["settled_rel"] > overall["mean_rel"] > SHRINK_ERROR + 0.05
+    assert overall["max_rel"] > 1.0  # the leader circles away from followers driving north
+    levels = r["formation_error"]["levels"]
+    assert set(levels) == {"1"} and levels["1"]["mean_m"] == pytest.approx(overall["mean_m"])
+
+
+class SpiralFirstEnv(ConstantPolicy):
+    """Env 0's followers spiral left at full throttle, the other envs drive straight."""
+
+    def __call__(self, td):
+        td = super().__call__(td)
+        td["followers", "action"][0] = 1.0
+        return td
+
+
+def test_only_the_first_episode_counts():
+    # Env 0: f3 (-230, -230) spirals out of the map within a few steps; envs 1-2 drive straight
+    # for the 60 steps. The finished env 0 keeps being stepped meanwhile; none of those steps may
+    # count (its vehicle out of the map would collect -100 per step, its path would grow).
+    r = evaluate(
+        SpiralFirstEnv(), "paper-9", config=EnvConfig(max_steps=60), num_layouts=3,
+        bank_offset=0, return_episodes=True,
+    )  # fmt: skip
+    check_consistent(r)
+    ep = r["episodes"]
+    assert ep["length_steps"][0] < 20 and ep["event"][0] in ("out_of_map", "vehicle")
+    assert r["end_rates"]["goal"] == 0
+    spiral_len = ep["length_steps"][0]
+    assert ep["duration_s"][0] == pytest.approx(0.5 * spiral_len)
+    assert ep["path_length_m"][0] == pytest.approx(5.0 * spiral_len, rel=1e-4)
+    # one follower collision of -100 in env 0, at most one per vehicle elsewhere
+    collision = r["reward_terms"]["followers"]["collision"]
+    assert -100.0 <= collision < 0.0
+    # env 0's own error statistics come from its few steps only, before the spiral grows wide
+    assert max(ep["slot_error_max_m"][0]) < 60.0
+
+
+def test_classical_controller_metrics():
+    # Checks the metrics, not the controller's tuning: success-only statistics must agree with
+    # the per-episode records, whatever the success rate.
+    r = evaluate(
+        "classical", "paper-9", config=EnvConfig(max_steps=150), num_layouts=3,
+        return_episodes=True,
+    )  # fmt: skip
+    check_consistent(r)
+    assert r["policy"] == "classical"
+    ep = r["episodes"]
+    won = [i for i, s in enumerate(ep["success"]) if s]
+    if won:
+        assert r["time_to_target_s"] == pytest.approx(
+            sum(ep["duration_s"][i] for i in won) / len(won)
+        )
+        assert 50.0 < r["time_to_target_s"] < 75.0  # a straight run takes about 58 s
+        assert r["path_ratio"] == pytest.approx(sum(ep["path_ratio"][i] for i in won) / len(won))
+        assert 0.95 < r["path_ratio"] < 1.3
+        assert all(ep["return_leader"][i] > 100 for i in won)  # goal reward plus progress
+    else:
+        assert r["time_to_target_s"] is None and r["path_ratio"] is None
+    levels = r["formation_error"]["levels"]
+    assert set(levels) == {"1", "2"}
+    assert (
+        levels["1"]["mean_rel"] < SHRINK_ERROR
+    )  # it closes the start gap, unlike driving straight
+
+
+def test_bank_offset_and_layout_labels():
+    r = evaluate(
+        ConstantPolicy(),
+        "paper-3",
+        config=EnvConfig(max_steps=5),
+        num_layouts=3,
+        bank_offset=98,
+        return_episodes=True,
+    )
+    assert r["episodes"]["layout"] == [98, 99, 0]
+    assert "episodes" not in evaluate(
+        ConstantPolicy(), "paper-3", config={"max_steps": 5}, num_layouts=2
+    )
+
+
+def test_resolve_policy(tmp_path):
+    env = FormationEnv("paper-3", num_envs=2, obstacles="bank")
+    from formation.controllers import ClassicalController
+
+    assert isinstance(resolve_policy("classical", env), ClassicalController)
+    stand_in = ConstantPolicy()
+    assert resolve_policy(stand_in, env) is stand_in
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        resolve_policy(tmp_path / "missing.pt", env)
+    with pytest.raises(ValueError, match="unknown policy"):
+        resolve_policy("clasical", env)
+
+
+def _save_checkpoint(path: Path) -> Path:
+    from formation.models import GROUPS, NetworkConfig, make_policy
+
+    net = NetworkConfig(num_cells=16, depth=1)
+    policy = make_policy(FormationEnv("paper-3", num_envs=1), net)
+    actors = {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)}
+    torch.save({"actors": actors, "network": asdict(net)}, path)
+    return path
+
+
+def test_checkpoint_policy_runs_on_a_larger_formation(tmp_path):
+    ckpt = _save_checkpoint(tmp_path / "tiny.pt")
+    r = evaluate(str(ckpt), "paper-5", config=EnvConfig(max_steps=20), num_layouts=2)
+    check_consistent(r)
+    assert r["policy"] == "tiny" and r["num_vehicles"] == 5
+
+
+def test_to_markdown_table():
+    cfg = EnvConfig(max_steps=30)
+    results = [
+        evaluate(ConstantPolicy(), "paper-9", config=cfg, num_layouts=2, policy_name="straight"),
+        evaluate(ConstantPolicy(), "paper-3", config=cfg, num_layouts=2, policy_name="straight"),
+    ]
+    table = to_markdown(results)
+    lines = table.strip().splitlines()
+    assert len(lines) == 4
+    widths = {line.count("|") for line in lines}
+    assert len(widths) == 1  # every row has the header's columns
+    for word in ("success", "obstacle", "route", "vehicle", "out of map", "time limit"):
+        assert word in lines[0]
+    assert lines[2].startswith("| straight | paper-9 (9) | 2 |")
+    assert "L1 29.3 %, L2 29.3 %" in lines[2] or "L1 –, L2 –" in lines[2]
+    assert "29.3 %" in lines[3]
+
+
+def test_cli_end_to_end(tmp_path):
+    out, md, pictures = tmp_path / "r.json", tmp_path / "r.md", tmp_path / "pics"
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    )
+    cmd = [
+        sys.executable, "-m", "formation.evaluate", "--policy", "classical",
+        "--formation", "paper-3", "--num-layouts", "2", "--out", str(out), "--markdown", str(md),
+        "--render", str(pictures), "--layout", "1", "--max-steps", "150", "--threads", "1",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    results = json.loads(out.read_text())
+    assert len(results) == 1
+    assert results[0]["formation"] == "paper-3" and results[0]["num_layouts"] == 2
+    check_consistent(results[0])
+    table = md.read_text()
+    assert "| classical | paper-3 (3) | 2 |" in table
+    assert table in done.stdout
+    png, gif = (
+        pictures / "classical_paper-3_layout1.png",
+        pictures / "classical_paper-3_layout1.gif",
+    )
+    assert png.stat().st_size > 20_000 and gif.stat().st_size > 10_000
+
+
+def test_cli_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        main(["--checkpoint", str(tmp_path / "nope.pt"), "--formation", "paper-3"])
+    assert err.value.code == 2
+    assert "no checkpoint at" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        main(["--policy", "classical", "--formation", "paper-4"])
+    assert err.value.code == 2
+    assert "unknown formation preset 'paper-4'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--formation", "paper-3"])  # neither --policy nor --checkpoint
+    capsys.readouterr()
+
+
+def test_cli_formation_file_and_json_list(tmp_path, capsys):
+    path = tmp_path / "vee.json"
+    path.write_text(json.dumps(Formation.preset("paper-5").to_dict()))
+    out = tmp_path / "r.json"
+    code = main(
+        ["--policy", "classical", "--formation", str(path), "paper-3", "--num-layouts", "1",
+         "--max-steps", "10", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    results = json.loads(out.read_text())
+    assert [r["formation"] for r in results] == ["vee", "paper-3"]
+    assert results[0]["num_vehicles"] == 5
+    assert "| classical | vee (5) |" in capsys.readouterr().out
