@@ -77,6 +77,9 @@ class EnvConfig:
     """m [ours]."""
     num_sensed_obstacles: int = 4
     num_sensed_neighbours: int = 2
+    slot_error_scale: float = 0.0
+    """When > 0, followers also see tanh(slot error in body frame / this), m: a fine-grained
+    view of small errors that the error / d features barely resolve [ours]."""
     leader_sees_half_width: bool = False
     """Append the formation's half-width / sensing_range to the leader's observation [ours]."""
 

@@ -309,8 +309,9 @@ class FormationEnv(EnvBase):
         timeout = (self.step_count >= cfg.max_steps) & (root_event == Event.NONE)
         root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
 
-        terms = self._reward_terms(before, after, reached, collided)
-        return self._observe(vehicle_event, root_event, terms)
+        slots = self.formation_slots()
+        terms = self._reward_terms(slots, before, after, reached, collided)
+        return self._observe(vehicle_event, root_event, terms, slots)
 
     # ------------------------------------------------------------------ pieces of a step
     def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
@@ -346,9 +347,10 @@ class FormationEnv(EnvBase):
             code = torch.where(hit, int(event), code)
         return code
 
-    def _reward_terms(self, before, after, reached, collided) -> dict[str, dict[str, torch.Tensor]]:
+    def _reward_terms(
+        self, slots, before, after, reached, collided
+    ) -> dict[str, dict[str, torch.Tensor]]:
         cfg = self.config
-        slots = self.formation_slots()
         error = torch.linalg.vector_norm(slots - self.position[:, 1:], dim=-1)
         heading_error = self.heading[:, self.parent_index] - self.heading[:, 1:]
         lead = leader_terms(before, after, reached, collided[:, 0], cfg)
@@ -370,11 +372,13 @@ class FormationEnv(EnvBase):
         vehicle_event: torch.Tensor,
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
+        slots: torch.Tensor | None = None,
     ) -> TensorDictBase:
         cfg, b, n_f = self.config, self.num_envs, self.num_followers
         pos, heading, speed = self.position, self.heading, self.speed
         idx = self.parent_index
-        slots = self.formation_slots()
+        if slots is None:
+            slots = self.formation_slots()
         slot_vec = slots - pos[:, 1:]
         obstacle_block = obstacle_features(pos, heading, self.obstacles, cfg)
         leader_obs = leader_observation(

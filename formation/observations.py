@@ -36,6 +36,7 @@ def leader_observation_size(config: EnvConfig) -> int:
 def follower_observation_size(config: EnvConfig) -> int:
     return (
         7
+        + (2 if config.slot_error_scale > 0 else 0)
         + OBSTACLE_FEATURES * config.num_sensed_obstacles
         + NEIGHBOUR_FEATURES * config.num_sensed_neighbours
     )
@@ -151,7 +152,8 @@ def follower_observation(
     neighbour_block: torch.Tensor,
     config: EnvConfig,
 ) -> torch.Tensor:
-    """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
+    """Follower: slot error ``p* - p`` in the body frame / d (and, when ``slot_error_scale > 0``,
+    ``tanh(error / slot_error_scale)``), sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
     block and the neighbour block.
 
@@ -165,7 +167,8 @@ def follower_observation(
     """
     vmax = config.follower_max_speed
     rel_heading = parent_heading - heading
-    err_body = to_body_frame(slot_error_world, heading) / distance.unsqueeze(-1)
+    err_m = to_body_frame(slot_error_world, heading)
+    err_body = err_m / distance.unsqueeze(-1)
     scalars = torch.stack(
         (
             torch.sin(rel_heading),
@@ -176,4 +179,7 @@ def follower_observation(
         ),
         dim=-1,
     )
-    return torch.cat((err_body, scalars, obstacle_block, neighbour_block), dim=-1)
+    parts = [err_body, scalars, obstacle_block, neighbour_block]
+    if config.slot_error_scale > 0:
+        parts.insert(1, torch.tanh(err_m / config.slot_error_scale))
+    return torch.cat(parts, dim=-1)
