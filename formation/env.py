@@ -30,7 +30,13 @@ from formation.observations import (
     obstacle_features,
 )
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS, follower_terms, leader_terms
-from formation.scenario import clear_starts, evaluation_bank, explicit_layout, sample_layouts
+from formation.scenario import (
+    clear_starts,
+    evaluation_bank,
+    explicit_layout,
+    sample_layouts,
+    validation_bank,
+)
 from formation.tree import Formation, FormationError, as_formation
 
 __all__ = ["FormationEnv"]
@@ -61,7 +67,9 @@ class FormationEnv(EnvBase):
             formation file path.
         num_envs: number of formations stepped at once.
         obstacles: ``None`` for a random layout per episode (SPEC.md §2); ``"bank"`` for the
-            evaluation bank (env ``i`` always gets bank layout ``(bank_offset + i) % size``); a list
+            evaluation bank (env ``i`` always gets bank layout ``(bank_offset + i) % size``);
+            ``"validation"`` for the same number of other fixed layouts, for model selection
+            (:func:`~formation.scenario.validation_bank`); a list
             of discs ``(x, y, radius)`` used by every env (``[]``: an empty map); or a tensor
             ``(num_envs, M, 3)`` of per-env layouts.
         seed: seeds the env's own generator (the global RNG is never touched).
@@ -155,11 +163,12 @@ class FormationEnv(EnvBase):
         if obstacles is None:
             layouts = explicit_layout([], cfg).expand(b, max(cfg.max_obstacles, 1), 3)
         elif isinstance(obstacles, str):
-            if obstacles != "bank":
+            if obstacles not in ("bank", "validation"):
                 raise ValueError(
-                    f"obstacles must be None, 'bank', a list or a tensor, got {obstacles!r}"
+                    "obstacles must be None, 'bank', 'validation', a list or a tensor, "
+                    f"got {obstacles!r}"
                 )
-            bank = evaluation_bank(cfg)
+            bank = evaluation_bank(cfg) if obstacles == "bank" else validation_bank(cfg)
             index = (torch.arange(b) + int(bank_offset)) % bank.shape[0]
             layouts = clear_starts(bank[index], self.starts.cpu(), self._start_clearance())
         elif isinstance(obstacles, torch.Tensor) and obstacles.ndim == 3:

@@ -226,6 +226,7 @@ def evaluate(
     config: EnvConfig | Mapping | None = None,
     num_layouts: int | None = None,
     bank_offset: int = 0,
+    layouts: str = "bank",
     device: torch.device | str = "cpu",
     settle_time: float = 20.0,
     return_episodes: bool = False,
@@ -246,6 +247,8 @@ def evaluate(
         num_layouts: number of bank layouts (one env each), default the whole bank
             (``config.eval_bank_size``); more than the bank wraps around.
         bank_offset: first bank layout.
+        layouts: ``"bank"`` (the evaluation bank) or ``"validation"`` (other fixed layouts, for
+            choosing a checkpoint during training without looking at the bank).
         device: torch device of the env (and of the policy, which must already be there).
         settle_time: the "after settling" statistics use the states with ``t >= settle_time``, s.
         return_episodes: also return per-episode arrays under ``"episodes"``.
@@ -270,7 +273,7 @@ def evaluate(
     if b < 1:
         raise ValueError(f"num_layouts must be >= 1, got {num_layouts!r}")
     env = FormationEnv(
-        tree, num_envs=b, obstacles="bank", bank_offset=bank_offset, config=config, device=device
+        tree, num_envs=b, obstacles=layouts, bank_offset=bank_offset, config=config, device=device
     )
     module = resolve_policy(policy, env)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

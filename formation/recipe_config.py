@@ -73,6 +73,7 @@ class TrainSection:
 class EvalSection:
     interval_frames: int = MISSING
     num_layouts_during_training: int = MISSING
+    use_best: bool = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

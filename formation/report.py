@@ -134,7 +134,16 @@ def write_report(
     out = Path(out)
     (out / "history.json").write_text(json.dumps(list(history)))
     (out / "evals.json").write_text(json.dumps(list(evals), indent=1))
-    lines = ["# Training report", "", f"Checkpoint: `{Path(checkpoint).name}`", ""]
+    ckpt = load_checkpoint(checkpoint)
+    env_config = ckpt.get("env_config")  # evaluate in the training physics
+    lines = [
+        "# Training report",
+        "",
+        f"Evaluated checkpoint: `{Path(checkpoint).name}`, taken after "
+        f"{ckpt['counters']['frames']} frames ({ckpt['counters']['train_time_s']:.0f} s of "
+        "training).",
+        "",
+    ]
     timing_file = out / "timing.json"
     if timing_file.exists():
         timing = json.loads(timing_file.read_text())
@@ -152,6 +161,8 @@ def write_report(
         lines += [
             "## Success on the training formation during training",
             "",
+            "Deterministic policy, validation layouts (disjoint from the evaluation bank).",
+            "",
             (
                 f"90% success first measured after {hit['frames']} frames and "
                 f"{hit['time_s']:.0f} s of training."
@@ -163,7 +174,6 @@ def write_report(
             "",
         ]
 
-    env_config = load_checkpoint(checkpoint).get("env_config")  # evaluate in the training physics
     results = []
     for name in cfg.eval.formations:
         results.append(

@@ -14,7 +14,15 @@ import torch
 
 from formation.config import EnvConfig
 
-__all__ = ["sample_layouts", "evaluation_bank", "explicit_layout", "clear_starts", "INACTIVE"]
+__all__ = [
+    "sample_layouts",
+    "evaluation_bank",
+    "validation_bank",
+    "explicit_layout",
+    "clear_starts",
+    "INACTIVE",
+    "VALIDATION_START",
+]
 
 INACTIVE = 1.0e6
 """Coordinate of inactive discs, m: far beyond any map and sensing range."""
@@ -81,13 +89,17 @@ def sample_layouts(
     return layouts
 
 
+VALIDATION_START = 100_000
+"""Index of the first validation layout: far from the evaluation bank's 0..eval_bank_size-1."""
+
+
 @functools.lru_cache(maxsize=8)
-def _bank(config: EnvConfig) -> torch.Tensor:
+def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
     start = torch.tensor(config.leader_start)
     layouts = []
-    for i in range(config.eval_bank_size):
-        # Bank layout i comes from seed 2*i+1; training generators are seeded with even
-        # numbers (see FormationEnv._set_seed), so no training layout shares a bank seed.
+    for i in range(first, first + size):
+        # Layout i comes from seed 2*i+1; training generators are seeded with even numbers
+        # (see FormationEnv._set_seed), so no training layout shares a bank seed.
         gen = torch.Generator().manual_seed(2 * i + 1)
         layouts.append(sample_layouts(1, config, gen, start))
     return torch.cat(layouts)
@@ -102,7 +114,21 @@ def evaluation_bank(config: EnvConfig | None = None) -> torch.Tensor:
     Returns:
         ``(eval_bank_size, max_obstacles, 3)`` a fresh copy (CPU).
     """
-    return _bank(config or EnvConfig()).clone()
+    config = config or EnvConfig()
+    return _bank(config, 0, config.eval_bank_size).clone()
+
+
+def validation_bank(config: EnvConfig | None = None, size: int | None = None) -> torch.Tensor:
+    """Layouts for model selection during training, disjoint from the evaluation bank.
+
+    Layout ``i`` is drawn like bank layouts, from seed ``2*(VALIDATION_START + i) + 1``, so
+    choosing a checkpoint on these never looks at the evaluation bank.
+
+    Returns:
+        ``(size or eval_bank_size, max_obstacles, 3)`` a fresh copy (CPU).
+    """
+    config = config or EnvConfig()
+    return _bank(config, VALIDATION_START, size or config.eval_bank_size).clone()
 
 
 def explicit_layout(

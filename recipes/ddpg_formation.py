@@ -112,18 +112,27 @@ def group_batch(batch, group: str):
     return batch.select(*keys).reshape(-1)
 
 
-def evaluate_policy(policy, formation, cfg: DictConfig, num_layouts: int) -> dict:
+def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
+    """Deterministic policy on the training formation over the validation layouts (never the
+    evaluation bank): the success curve and the choice of ``best.pt`` come from here."""
     from formation.evaluate import evaluate
 
-    return evaluate(
+    result = evaluate(
         policy,
-        formation,
-        config=FormationEnv(
-            formation, num_envs=1, **OmegaConf.to_container(cfg.env.overrides)
-        ).config,
-        num_layouts=num_layouts,
+        cfg.env.formation,
+        config=env_config,
+        num_layouts=cfg.eval.num_layouts_during_training,
+        layouts="validation",
         device=cfg.device,
     )
+    settled = result["formation_error"]["overall"]["settled_rel"]
+    settled = 1.0 if settled is None else min(1.0, settled)
+    # success first; the settled slot error (a share of d) breaks ties
+    return {
+        "success": result["success_rate"],
+        "settled_error": settled,
+        "score": result["success_rate"] - 0.1 * settled,
+    }
 
 
 # ----------------------------------------------------------------------------- the recipe
@@ -309,13 +318,12 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
-                result = evaluate_policy(
-                    policy, base_env.formation, cfg, cfg.eval.num_layouts_during_training
-                )
-                evals.append(
-                    {"frames": frames, "time_s": train_time, "success": result["success_rate"]}
-                )
-                row["eval/success"] = result["success_rate"]
+                result = validate(policy, base_env.config, cfg)
+                evals.append({"frames": frames, "time_s": train_time, **result})
+                row["eval/success"] = result["success"]
+                row["eval/settled_error"] = result["settled_error"]
+                if result["score"] >= max(e["score"] for e in evals):
+                    checkpoint(out / "best.pt")
             history.append(row)
             if logger is not None:
                 for key, value in row.items():
@@ -346,8 +354,10 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         }
         (out / "timing.json").write_text(json.dumps(timing, indent=2))
     ckpt_path = checkpoint(out / "checkpoint.pt")
+    if evals and cfg.eval.use_best and (out / "best.pt").is_file():
+        ckpt_path = out / "best.pt"
 
-    # Report: the trained policy and the classical controller on the evaluation bank.
+    # Report: the chosen policy and the classical controller on the evaluation bank.
     from formation.report import write_report
 
     report = write_report(out, ckpt_path, cfg, history, evals)

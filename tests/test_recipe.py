@@ -63,6 +63,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "paper-3_trajectory.png",
         "paper-3.gif",
         "timing.json",
+        "best.pt",
     ):
         assert (out / name).is_file(), name
     assert list((out / "logs").rglob("*.csv")), "csv logger wrote nothing"
