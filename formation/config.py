@@ -86,6 +86,8 @@ class EnvConfig:
     # Rewards (§7)
     goal_reward: float = 100.0
     collision_penalty: float = 100.0
+    leader_steering_weight: float = 0.0
+    """Weight of the leader's -(omega / omega_max)^2 term [ours; 0: SPEC.md §7 as written]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1

@@ -362,7 +362,8 @@ class FormationEnv(EnvBase):
         cfg = self.config
         error = torch.linalg.vector_norm(slots - self.position[:, 1:], dim=-1)
         heading_error = self.heading[:, self.parent_index] - self.heading[:, 1:]
-        lead = leader_terms(before, after, reached, collided[:, 0], cfg)
+        turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
+        lead = leader_terms(before, after, reached, collided[:, 0], turn, cfg)
         follow = follower_terms(error, self.slot_distance, heading_error, collided[:, 1:], cfg)
         return {
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},

@@ -46,7 +46,7 @@ def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
     """Per-group returns, per-group reward terms, success rate and losses against frames."""
     keys = sorted({k for row in history for k in row})
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
-    leader_terms = ("progress", "goal", "collision")
+    leader_terms = ("progress", "goal", "collision", "steering")
     follower_terms = ("formation", "heading", "in_slot", "collision")
 
     def terms(group: str, names: Sequence[str]) -> list[str]:

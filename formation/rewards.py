@@ -12,7 +12,7 @@ from formation.config import EnvConfig
 
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
-LEADER_TERMS = ("progress", "goal", "collision")
+LEADER_TERMS = ("progress", "goal", "collision", "steering")
 FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
 
 
@@ -21,6 +21,7 @@ def leader_terms(
     distance_after: torch.Tensor,
     reached: torch.Tensor,
     collided: torch.Tensor,
+    turn_fraction: torch.Tensor,
     config: EnvConfig,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
@@ -29,16 +30,20 @@ def leader_terms(
         distance_before, distance_after: distance to the target at t and t+1, m.
         reached: bool, the leader reached the target at t+1.
         collided: bool, the leader's own collision (obstacle, route, vehicle, out of map).
+        turn_fraction: the leader's turn rate / its limit, in [-1, 1].
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
-        ``collision`` = -collision_penalty on a collision.
+        ``collision`` = -collision_penalty on a collision; ``steering`` =
+        -leader_steering_weight * turn_fraction^2, gentle turns that followers can track (0 by
+        default: not in SPEC.md §7).
     """
     step = config.leader_speed * config.dt
     return {
         "progress": ((distance_before - distance_after) / step).clamp(-1.0, 1.0),
         "goal": reached.to(distance_after.dtype) * config.goal_reward,
         "collision": collided.to(distance_after.dtype) * -config.collision_penalty,
+        "steering": -config.leader_steering_weight * turn_fraction.square(),
     }
 
 
