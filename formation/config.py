@@ -60,11 +60,11 @@ class EnvConfig:
     leader_speed: float = 10.0
     """The leader's constant speed, m/s [paper]."""
     leader_max_turn_rate: float = math.pi / 6
-    """Leader's |omega| limit, rad/s [ours]."""
+    """Limit of the leader's absolute turn rate, rad/s [ours]."""
     follower_max_turn_rate: float = math.pi / 3
-    """Followers' |omega| limit, rad/s [ours]."""
+    """Limit of the followers' absolute turn rate, rad/s [ours]."""
     follower_max_accel: float = 1.0
-    """Followers' |a| limit, m/s^2 [paper]."""
+    """Limit of the followers' absolute acceleration, m/s^2 [paper]."""
     follower_initial_speed: float = 10.0
     """m/s [paper]."""
     follower_min_speed: float = 0.0

@@ -63,8 +63,8 @@ def follower_terms(
         collided: bool, the follower's own collision.
 
     Returns:
-        ``formation`` = -min(|e| / d, cap); ``heading`` = -w (1 - cos) / 2; ``in_slot`` = +bonus
-        when |e| < in_slot_radius; ``collision`` = -collision_penalty.
+        ``formation`` = ``-min(|e| / d, cap)``; ``heading`` = ``-w (1 - cos) / 2``; ``in_slot`` =
+        +bonus when ``|e| < in_slot_radius``; ``collision`` = -collision_penalty.
     """
     dtype = slot_error.dtype
     return {

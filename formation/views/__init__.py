@@ -64,7 +64,7 @@ def __getattr__(name: str):
 
 
 def _position_bound(env) -> float:
-    """Largest |x| or |y| any vehicle can report, m.
+    """Largest ``|x|`` or ``|y|`` any vehicle can report, m.
 
     A vehicle leaves the map (and ends the episode) as soon as its disc crosses the border, so
     the furthest it is ever observed is one step of the fastest vehicle beyond the border.
