@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 from formation.config import EnvConfig
 from formation.dynamics import unicycle_step
 from formation.events import Event
-from formation.geometry import closest_approach_distance, segment_point_distance
+from formation.geometry import closest_approach_distance, planar_norm, segment_point_distance
 from formation.observations import (
     follower_observation,
     follower_observation_size,
@@ -301,13 +301,13 @@ class FormationEnv(EnvBase):
         pos, heading, speed = unicycle_step(
             old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
         )
-        before = torch.linalg.vector_norm(self.target - old_pos[:, 0], dim=-1)
+        before = planar_norm(self.target - old_pos[:, 0])
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
         vehicle_event = self._collisions(old_pos, pos)  # (B, n), 0 or a collision code
         collided = vehicle_event > 0
-        after = torch.linalg.vector_norm(self.target - pos[:, 0], dim=-1)
+        after = planar_norm(self.target - pos[:, 0])
         reached = (after <= cfg.target_radius) & ~collided[:, 0]
         vehicle_event[:, 0] = torch.where(reached, Event.GOAL, vehicle_event[:, 0])
 
@@ -360,7 +360,7 @@ class FormationEnv(EnvBase):
         self, slots, before, after, reached, collided
     ) -> dict[str, dict[str, torch.Tensor]]:
         cfg = self.config
-        error = torch.linalg.vector_norm(slots - self.position[:, 1:], dim=-1)
+        error = planar_norm(slots - self.position[:, 1:])
         heading_error = self.heading[:, self.parent_index] - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         lead = leader_terms(before, after, reached, collided[:, 0], turn, cfg)
@@ -445,7 +445,7 @@ class FormationEnv(EnvBase):
                 "heading": heading[:, 1:, None],
                 "speed": speed[:, 1:, None],
                 "slot": slots,
-                "slot_error": torch.linalg.vector_norm(slot_vec, dim=-1, keepdim=True),
+                "slot_error": planar_norm(slot_vec, keepdim=True),
                 "event": vehicle_event[:, 1:, None],
                 "reward_terms": terms["followers"],
                 "done": done[:, 1:],

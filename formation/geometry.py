@@ -9,11 +9,18 @@ from __future__ import annotations
 import torch
 
 __all__ = [
+    "planar_norm",
     "to_body_frame",
     "segment_point_distance",
     "closest_approach_distance",
     "nearest_k",
 ]
+
+
+def planar_norm(vectors: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """Length of ``(*batch, 2)`` vectors (faster than a norm over a last axis of size 2)."""
+    out = torch.hypot(vectors[..., 0], vectors[..., 1])
+    return out.unsqueeze(-1) if keepdim else out
 
 
 def to_body_frame(vectors: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
@@ -45,12 +52,14 @@ def segment_point_distance(
         ``(*batch, n, m)`` the shortest distance from point ``j`` to segment ``i``, m. A segment
         of zero length is its start point.
     """
-    seg = (end - start).unsqueeze(-2)  # (*b, n, 1, 2)
-    rel = points.unsqueeze(-3) - start.unsqueeze(-2)  # (*b, n, m, 2)
-    length_sq = (seg * seg).sum(-1).clamp_min(1e-12)
-    t = ((rel * seg).sum(-1) / length_sq).clamp(0.0, 1.0)
-    closest = seg * t.unsqueeze(-1)
-    return torch.linalg.vector_norm(rel - closest, dim=-1)
+    # Component-wise: a norm or a sum over a last axis of size 2 is much slower than this.
+    sx = (end[..., 0] - start[..., 0]).unsqueeze(-1)  # (*b, n, 1)
+    sy = (end[..., 1] - start[..., 1]).unsqueeze(-1)
+    rx = points[..., 0].unsqueeze(-2) - start[..., 0].unsqueeze(-1)  # (*b, n, m)
+    ry = points[..., 1].unsqueeze(-2) - start[..., 1].unsqueeze(-1)
+    length_sq = (sx * sx + sy * sy).clamp_min(1e-12)
+    t = ((rx * sx + ry * sy) / length_sq).clamp(0.0, 1.0)
+    return torch.hypot(rx - t * sx, ry - t * sy)
 
 
 def closest_approach_distance(start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
@@ -66,12 +75,15 @@ def closest_approach_distance(start: torch.Tensor, end: torch.Tensor) -> torch.T
     Returns:
         ``(*batch, n, n)`` symmetric, with the diagonal equal to 0.
     """
-    rel0 = start.unsqueeze(-2) - start.unsqueeze(-3)  # (*b, n, n, 2) p_i - p_j at t=0
-    rel1 = end.unsqueeze(-2) - end.unsqueeze(-3)
-    drift = rel1 - rel0
-    drift_sq = (drift * drift).sum(-1).clamp_min(1e-12)
-    t = (-(rel0 * drift).sum(-1) / drift_sq).clamp(0.0, 1.0)
-    return torch.linalg.vector_norm(rel0 + drift * t.unsqueeze(-1), dim=-1)
+    x0, y0 = start[..., 0], start[..., 1]
+    rx = x0.unsqueeze(-1) - x0.unsqueeze(-2)  # (*b, n, n) p_i - p_j at t=0
+    ry = y0.unsqueeze(-1) - y0.unsqueeze(-2)
+    x1, y1 = end[..., 0], end[..., 1]
+    dx = (x1.unsqueeze(-1) - x1.unsqueeze(-2)) - rx  # change of p_i - p_j over the step
+    dy = (y1.unsqueeze(-1) - y1.unsqueeze(-2)) - ry
+    drift_sq = (dx * dx + dy * dy).clamp_min(1e-12)
+    t = (-(rx * dx + ry * dy) / drift_sq).clamp(0.0, 1.0)
+    return torch.hypot(rx + t * dx, ry + t * dy)
 
 
 def nearest_k(

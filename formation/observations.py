@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from formation.config import EnvConfig
-from formation.geometry import nearest_k, to_body_frame
+from formation.geometry import nearest_k, planar_norm, to_body_frame
 
 __all__ = [
     "obstacle_features",
@@ -63,7 +63,7 @@ def obstacle_features(
     rng = config.sensing_range
     rel = obstacles[:, None, :, :2] - position[:, :, None, :]  # (B, n, M, 2)
     radius = obstacles[:, None, :, 2].expand(rel.shape[:-1])
-    surface = torch.linalg.vector_norm(rel, dim=-1) - radius
+    surface = planar_norm(rel) - radius
     valid = (surface < rng) & (radius > 0)
     index, found = nearest_k(surface, config.num_sensed_obstacles, valid)
     rel_body = to_body_frame(_gather(rel, index), heading.unsqueeze(-1))
@@ -96,7 +96,7 @@ def neighbour_features(
     n = position.shape[-2]
     own = position[:, 1:]  # followers
     rel = position[:, None, :, :] - own[:, :, None, :]  # (B, N, n, 2)
-    dist = torch.linalg.vector_norm(rel, dim=-1)
+    dist = planar_norm(rel)
     not_self = torch.ones(n - 1, n, dtype=torch.bool, device=position.device)
     not_self[torch.arange(n - 1), torch.arange(1, n)] = False
     index, found = nearest_k(dist, config.num_sensed_neighbours, not_self & (dist < rng))
@@ -127,7 +127,7 @@ def leader_observation(
         ``(B, 1, leader_observation_size(config))``.
     """
     to_target = target - position
-    dist = torch.linalg.vector_norm(to_target, dim=-1)
+    dist = planar_norm(to_target)
     bearing = torch.atan2(to_target[..., 1], to_target[..., 0]) - heading
     parts = [
         (dist / initial_distance).unsqueeze(-1),
