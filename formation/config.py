@@ -54,7 +54,7 @@ class EnvConfig:
     obstacle_gap: float = 0.0
     """Minimum gap between two obstacles, m [ours]."""
     eval_bank_size: int = 100
-    """Number of layouts in the evaluation bank (seeds 0..size-1) [ours]."""
+    """Number of layouts in the evaluation bank [ours]: layout i is drawn from seed 2i+1."""
 
     # Vehicles (§3)
     leader_speed: float = 10.0

@@ -152,10 +152,10 @@ def follower_observation(
     neighbour_block: torch.Tensor,
     config: EnvConfig,
 ) -> torch.Tensor:
-    """Follower: slot error ``p* - p`` in the body frame / d (and, when ``slot_error_scale > 0``,
-    ``tanh(error / slot_error_scale)``), sin and cos of ``psi_P - psi``,
+    """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
-    block and the neighbour block.
+    block, the neighbour block and, when ``slot_error_scale > 0``, ``tanh(error /
+    slot_error_scale)`` in the body frame.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
@@ -180,6 +180,6 @@ def follower_observation(
         dim=-1,
     )
     parts = [err_body, scalars, obstacle_block, neighbour_block]
-    if config.slot_error_scale > 0:
-        parts.insert(1, torch.tanh(err_m / config.slot_error_scale))
+    if config.slot_error_scale > 0:  # last, so that the other features keep their places
+        parts.append(torch.tanh(err_m / config.slot_error_scale))
     return torch.cat(parts, dim=-1)

@@ -133,6 +133,9 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         high = [err, err, 1.0, 1.0, dv, 1.0, 1.0, *obs_hi]
         low += [-1.0, -1.0, 0.0] * k
         high += [1.0, 1.0, 1.0] * k
+        if cfg.slot_error_scale > 0:  # tanh of the slot error in the body frame
+            low += [-1.0, -1.0]
+            high += [1.0, 1.0]
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]

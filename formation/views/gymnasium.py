@@ -168,8 +168,9 @@ class FormationGymEnv(gymnasium.Env):
         formation: a :class:`~formation.tree.Formation`, preset or file; default: a leader and
             one follower for ``"follower"``, ``"paper-3"`` for ``"leader"``.
         follower: index (in the ``followers`` group) of the learning follower.
-        obstacles, config, device, bank_offset, **overrides: passed to
-            :class:`~formation.env.FormationEnv`.
+        obstacles, config, device: passed to :class:`~formation.env.FormationEnv`.
+        **overrides: :class:`~formation.config.EnvConfig` fields (or ``bank_offset``), passed
+            on too.
         controller_kwargs: passed to :class:`~formation.controllers.ClassicalController`.
         render_mode: ``None`` or ``"rgb_array"``.
     """

@@ -62,8 +62,9 @@ class FormationParallelEnv(ParallelEnv):
     Args:
         formation: a :class:`~formation.tree.Formation`, preset name or file (as for
             :class:`~formation.env.FormationEnv`).
-        obstacles, seed, config, device, **overrides: passed to
-            :class:`~formation.env.FormationEnv` (``num_envs=1``).
+        obstacles, seed, config, device: passed to :class:`~formation.env.FormationEnv`
+            (``num_envs=1``).
+        **overrides: :class:`~formation.config.EnvConfig` fields, passed on too.
         render_mode: ``None`` or ``"rgb_array"``.
         env: an existing :class:`~formation.env.FormationEnv` with ``num_envs=1`` to view
             instead of building one (then the other env arguments must be left out).
