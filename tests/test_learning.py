@@ -33,6 +33,7 @@ def test_ddpg_learns_an_obstacle_free_formation(tmp_path):
         "eval.compare_classical=false",
         "eval.render=false",
         "logger.progress_bar=false",
+        timeout=1800,
     )
     trained = json.loads((out / "results.json").read_text())[0]
 

@@ -28,7 +28,7 @@ TINY = [
 ]
 
 
-def run(*overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+def run(*overrides: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONHASHSEED="0")
     proc = subprocess.run(
         [sys.executable, str(RECIPE), *overrides],
@@ -36,7 +36,7 @@ def run(*overrides: str, check: bool = True) -> subprocess.CompletedProcess:
         capture_output=True,
         text=True,
         env=env,
-        timeout=300,
+        timeout=timeout,
     )
     if check and proc.returncode != 0:
         raise AssertionError(f"recipe failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
