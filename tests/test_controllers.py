@@ -1,0 +1,220 @@
+"""Tests of formation.controllers: the classical baseline, as a TorchRL policy on FormationEnv."""
+
+from __future__ import annotations
+
+import doctest
+import math
+
+import pytest
+import torch
+
+import formation.controllers as controllers
+from formation.config import EnvConfig
+from formation.controllers import ClassicalController, free_heading
+from formation.env import FormationEnv
+from formation.events import Event
+from formation.tree import Formation
+
+SETTLE_STEPS = 40  # 20 s at dt = 0.5 s
+COLLISIONS = (Event.OBSTACLE, Event.ROUTE, Event.VEHICLE, Event.OUT_OF_MAP)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def run_first_episodes(env: FormationEnv, policy, max_steps: int | None = None) -> dict:
+    """Runs every env until its first episode ends (or ``max_steps``).
+
+    Returns:
+        ``event`` ``(B,)`` the root event that ended each first episode (0: still running),
+        ``steps`` ``(B,)`` its length, ``error`` ``(T, B, N)`` slot error / slot distance after
+        every step (NaN once the env's first episode is over), ``events`` ``(T, B)`` the root
+        event after every step (0 once over).
+    """
+    max_steps = env.config.max_steps if max_steps is None else max_steps
+    b = env.num_envs
+    td = env.reset()
+    over = torch.zeros(b, dtype=torch.bool)
+    event = torch.zeros(b, dtype=torch.long)
+    steps = torch.zeros(b, dtype=torch.long)
+    errors, events = [], []
+    for t in range(max_steps):
+        td = policy(td)
+        td, td_next = env.step_and_maybe_reset(td)
+        ev = td["next", "event"][:, 0]
+        frac = td["next", "followers", "slot_error"][..., 0] / env.slot_distance
+        errors.append(torch.where(over.unsqueeze(-1), torch.nan, frac))
+        events.append(torch.where(over, 0, ev))
+        ended = ~over & (ev != Event.NONE)
+        event = torch.where(ended, ev, event)
+        steps = torch.where(ended, t + 1, steps)
+        over |= ended
+        td = td_next
+        if bool(over.all()):
+            break
+    return {
+        "event": event,
+        "steps": steps,
+        "error": torch.stack(errors),
+        "events": torch.stack(events),
+    }
+
+
+# ---------------------------------------------------------------------------- the module
+def test_is_a_policy_with_documented_keys_and_bounded_actions():
+    env = FormationEnv("paper-9", num_envs=5, obstacles=None, seed=3)
+    policy = ClassicalController(env)
+    assert ("leader", "action") in policy.out_keys and ("followers", "action") in policy.out_keys
+    td = env.reset()
+    assert all(key in td.keys(True) for key in policy.in_keys)
+    out = policy(td.clone())
+    assert out["leader", "action"].shape == (5, 1, 1)
+    assert out["followers", "action"].shape == (5, 8, 2)
+    for key in policy.out_keys:
+        assert torch.isfinite(out[key]).all()
+        assert out[key].abs().max() <= 1.0
+    # No state: the same input gives the same output.
+    again = policy(td.clone())
+    for key in policy.out_keys:
+        assert torch.equal(out[key], again[key])
+
+
+def test_env_rollout_with_auto_reset():
+    env = FormationEnv("paper-3", num_envs=3, obstacles=None, seed=1, max_steps=30)
+    policy = ClassicalController(env)
+    td = env.rollout(70, policy, break_when_any_done=False)
+    assert td.batch_size == (3, 70)
+    assert td["followers", "action"].abs().max() <= 1.0
+    assert bool(td["next", "done"].any())  # the time limit reset every env at least once
+
+
+def test_obstacle_map_is_read_from_the_env_at_every_call():
+    env = FormationEnv("paper-3", num_envs=4, obstacles=None, seed=0)
+    policy = ClassicalController(env)
+    like = torch.zeros(1)
+    env.reset()
+    first = env.obstacles.clone()
+    assert torch.equal(policy.obstacles(4, like), env.obstacles)
+    env.reset()  # a full reset draws new layouts
+    assert not torch.equal(first, env.obstacles)
+    assert torch.equal(policy.obstacles(4, like), env.obstacles)
+
+
+def test_observation_carries_the_parent_turn_rate_the_controller_reads():
+    env = FormationEnv("paper-5", num_envs=2, obstacles=[], seed=0)
+    td = env.reset()
+    td["leader", "action"] = torch.full((2, 1, 1), 0.5)
+    td["followers", "action"] = torch.full((2, 4, 2), -0.25)
+    nxt = env.step(td)["next"]
+    frac = nxt["followers", "observation"][..., controllers.PARENT_TURN_INDEX]
+    expected = torch.where(env.parent_index == 0, 0.5, -0.25).expand(2, -1)
+    assert torch.allclose(frac, expected)
+
+
+def test_without_env_matches_with_env():
+    disc = [(-150.0, -100.0, 15.0)]
+    env = FormationEnv("paper-5", num_envs=2, obstacles=disc, seed=0)
+    td = env.reset()
+    for _ in range(10):
+        td = env.step_and_maybe_reset(ClassicalController(env)(td))[1]
+    with_env = ClassicalController(env)
+    a = with_env(td.clone())
+    b = ClassicalController(formation="paper-5", config=EnvConfig(), obstacles=disc)(td.clone())
+    for key in with_env.out_keys:
+        assert torch.allclose(a[key], b[key])
+
+
+def test_clearance_accounts_for_half_width_and_is_a_parameter():
+    env = FormationEnv("paper-9", num_envs=1, obstacles=[])
+    cfg = env.config
+    default = ClassicalController(env, clearance_margin=6.0)
+    half = env.formation.half_width()
+    assert default.inflation[0].item() == pytest.approx(half + cfg.vehicle_radius + 6.0)
+    assert default.inflation[-1].item() == pytest.approx(cfg.vehicle_radius + 3.0)
+    custom = ClassicalController(env, clearance=20.0, clearance_levels=(1.0, 0.0))
+    assert custom.inflation.tolist() == pytest.approx([20.0, cfg.vehicle_radius + 3.0])
+    # A wider formation turns more gently.
+    small = ClassicalController(FormationEnv("paper-3", num_envs=1, obstacles=[]))
+    assert small.leader_turn_limit > default.leader_turn_limit
+    assert default.leader_turn_limit <= cfg.leader_max_turn_rate
+
+
+def test_rejects_unknown_feedforward_and_missing_formation():
+    with pytest.raises(ValueError, match="turn_feedforward"):
+        ClassicalController(formation="paper-3", turn_feedforward="sideways")
+    with pytest.raises(ValueError, match="formation"):
+        ClassicalController()
+
+
+def test_free_heading_goes_around_a_disc_and_keeps_a_free_bearing():
+    position = torch.zeros(1, 1, 2)
+    east = torch.zeros(1, 1)
+    speed = torch.full((1, 1), 10.0)
+    kw = dict(
+        speed=speed,
+        inflation=torch.tensor([5.0]),
+        reach=torch.full((1, 1), 100.0),
+        turn_rate=torch.tensor([0.5]),
+        turn_accel=torch.tensor([1.0]),
+    )
+    ahead = torch.tensor([[[40.0, 0.0, 10.0]]])
+    chosen, level, dyn = free_heading(position, east, east, obstacles=ahead, **kw)
+    assert abs(chosen.item()) >= math.asin(15.0 / 40.0)  # clears the inflated disc
+    assert level.item() == 0 and dyn.item() == 0
+    aside = torch.tensor([[[40.0, 60.0, 10.0]]])
+    chosen, _, _ = free_heading(position, east, east, obstacles=aside, **kw)
+    assert chosen.item() == pytest.approx(0.0)
+    inactive = torch.tensor([[[1.0e6, 1.0e6, 0.0]]])
+    chosen, _, _ = free_heading(position, east, east, obstacles=inactive, **kw)
+    assert chosen.item() == pytest.approx(0.0)
+
+
+def test_docstring_examples():
+    result = doctest.testmod(controllers, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
+
+
+# ---------------------------------------------------------------------------- free space
+@pytest.mark.parametrize("name", ["paper-3", "paper-5", "paper-9"])
+def test_free_space_holds_the_formation_and_reaches_the_target(name):
+    env = FormationEnv(name, num_envs=2, obstacles=[], seed=0, validate_actions=False)
+    result = run_first_episodes(env, ClassicalController(env))
+    assert (result["event"] == Event.GOAL).all(), result["event"]
+    hit = torch.zeros_like(result["events"], dtype=torch.bool)
+    for code in COLLISIONS:
+        hit |= result["events"] == code
+    assert not hit.any()
+    settled = result["error"][SETTLE_STEPS - 1 :]  # from 20 s until the episode ends
+    assert int(result["steps"].min()) > SETTLE_STEPS
+    worst = float(settled.nan_to_num(0.0).max())
+    assert worst <= 0.10, f"{name}: slot error reached {worst:.3f} of the slot distance"
+
+
+# ---------------------------------------------------------------------------- evaluation bank
+def bank_success(form) -> tuple[float, float]:
+    """Success rate and mean settled slot error / distance over the 100-layout bank."""
+    env = FormationEnv(form, num_envs=100, obstacles="bank", seed=0, validate_actions=False)
+    result = run_first_episodes(env, ClassicalController(env))
+    success = float((result["event"] == Event.GOAL).float().mean())
+    settled = result["error"][SETTLE_STEPS - 1 :]
+    return success, float(settled.nanmean())
+
+
+@pytest.mark.parametrize(
+    ("form", "floor"),
+    [
+        ("paper-3", 0.9),  # measured 1.00
+        ("paper-9", 0.85),  # measured 1.00
+        pytest.param("paper-5", 0.9, marks=pytest.mark.slow),  # measured 0.99
+        pytest.param("recursive-27", 0.7, marks=pytest.mark.slow),  # measured 0.88
+    ],
+)
+def test_bank_success_rate(form, floor):
+    success, error = bank_success(Formation.preset(form))
+    assert success >= floor, f"{form}: success {success:.2f} < {floor}"
+    assert error < 0.2, f"{form}: mean settled slot error {error:.3f} of the slot distance"
