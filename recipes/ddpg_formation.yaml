@@ -13,11 +13,12 @@ output_dir: null             # run folder; null: outputs/<date>_<time>_<exp_name
 env:
   formation: paper-3         # training formation: a preset name or a YAML/JSON formation file
   num_envs: 64               # formations simulated in parallel
-  overrides: {}              # formation.EnvConfig fields; add one with +env.overrides.max_steps=300
+  overrides:                 # formation.EnvConfig fields; add others with +env.overrides.max_steps=300
+    slot_error_scale: 2.0    # followers also see tanh(slot error / 2 m): +19 pts paper-3, +42 pts paper-9 (docs/training.md)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
-  total_frames: 768000       # env steps of training
+  total_frames: 448000       # env steps of training
   init_random_frames: 6400   # first env steps taken with uniform random actions
 
 buffer:
@@ -46,7 +47,7 @@ exploration:
   annealing_fraction: 0.6    # share of the iterations over which sigma falls linearly
 
 train:
-  time_budget_s: 0.0         # stop collecting after this many seconds of training (0: no limit)
+  time_budget_s: 690.0       # stop collecting after this many seconds (0: no limit): keeps the default run under 15 min
 
 eval:
   interval_frames: 64000     # validate the deterministic policy every this many env steps (0: never)
