@@ -126,20 +126,24 @@ class FormationEnv(EnvBase):
     # ------------------------------------------------------------------ setup
     def _setup_geometry(self) -> None:
         cfg, dev = self.config, self.device
-        offsets = self.formation.nominal_offsets() * cfg.start_scale
+        nominal = self.formation.nominal_offsets()
         turn = cfg.initial_heading - math.pi / 2  # offsets are for a leader heading north
         c, s = math.cos(turn), math.sin(turn)
-        rot = torch.tensor([[c, -s], [s, c]])
-        offsets = offsets @ rot.T
-        starts = torch.tensor(cfg.leader_start) + offsets
-        bound = cfg.map_half_size - cfg.start_margin - cfg.vehicle_radius
-        lo, hi = starts.min(0).values, starts.max(0).values
-        if bool(((hi - lo) > 2 * bound).any()):
-            raise FormationError(
-                f"the formation's start spans {float((hi - lo).max()):.1f} m, more than the "
-                f"{2 * bound:.1f} m the map allows (map_half_size={cfg.map_half_size})"
-            )
-        shift = (-bound - lo).clamp_min(0) - (hi - bound).clamp_min(0)
+        nominal = nominal @ torch.tensor([[c, -s], [s, c]]).T
+        starts = torch.tensor(cfg.leader_start) + nominal * cfg.start_scale
+        # Move the leader's start inward (large formations only) until every vehicle starts
+        # start_margin inside the map and the formation, once spread into its slots, fits too.
+        leader = torch.tensor(cfg.leader_start)
+        shift = torch.zeros(2)
+        for points, margin in ((starts, cfg.start_margin), (leader + nominal, 0.0)):
+            bound = cfg.map_half_size - margin - cfg.vehicle_radius
+            lo, hi = points.min(0).values + shift, points.max(0).values + shift
+            if bool(((hi - lo) > 2 * bound).any()):
+                raise FormationError(
+                    f"the formation spans {float((hi - lo).max()):.1f} m, more than the "
+                    f"{2 * bound:.1f} m the map allows (map_half_size={cfg.map_half_size})"
+                )
+            shift = shift + (-bound - lo).clamp_min(0) - (hi - bound).clamp_min(0)
         self.starts = (starts + shift).to(dev)  # (n, 2) world frame
         target = torch.tensor(cfg.target, device=dev)
         self.target = target

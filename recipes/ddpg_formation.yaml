@@ -18,7 +18,7 @@ env:
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
-  total_frames: 448000       # env steps of training
+  total_frames: 1088000      # env steps of training (about 11 min at 1,600 frames/s on 2 cores)
   init_random_frames: 6400   # first env steps taken with uniform random actions
 
 buffer:
