@@ -284,7 +284,8 @@ class ClassicalController(TensorDictModuleBase):
     """A batched classical leader–follower controller, usable as a TorchRL policy.
 
     The control laws are described in the module docstring. Every gain is a constructor
-    parameter; the defaults are the tuned values. Units: m, s, rad (rad/s, m/s, m/s^2).
+    parameter; the defaults are the tuned values. Units: m, s, rad (rad/s, m/s, m/s^2). The
+    "Keyword Args" are the leader's gains, the "Other Parameters" the followers'.
 
     Args:
         env: a :class:`~formation.env.FormationEnv`: its formation, config and target are used,
@@ -297,7 +298,7 @@ class ClassicalController(TensorDictModuleBase):
         obstacles: when no ``env`` is given: discs ``(x, y, r)`` world frame, m, ``(M, 3)`` or
             ``(B, M, 3)``, or a callable returning them; ``None`` for an empty map.
 
-    Leader:
+    Keyword Args:
         clearance: clearance from obstacle surfaces the leader tries first, m. Default
             (``None``): the formation's half-width + vehicle radius + ``clearance_margin``.
         clearance_margin: m (default 6).
@@ -328,7 +329,7 @@ class ClassicalController(TensorDictModuleBase):
         arc_samples: chords per candidate turn (default 8).
         leader_fan_step: spacing of the fan of candidate headings, degrees (default 10).
 
-    Followers:
+    Other Parameters:
         position_gain: correction ``k_p * (slot - p)``, 1/s (default 0.5).
         braking_fraction: the correction is at most ``sqrt(2 * fraction * a_max * |error|)``
             (default 0.5).
@@ -358,11 +359,10 @@ class ClassicalController(TensorDictModuleBase):
         follower_arc_fraction: the candidate turns use this fraction of the turn-rate limit
             (default 0.7).
         follower_fan_step: spacing of the fan of candidate headings, degrees (default 15).
-
-    Both:
-        aim_margin: the tangent candidates aim this far outside the inflated discs, m
-            (default 2).
-        turn_weight: cost per rad of turn from the current heading, in the search (default 0.1).
+        aim_margin: (leader and followers) the tangent candidates aim this far outside the
+            inflated discs, m (default 2).
+        turn_weight: (leader and followers) cost per rad of turn from the current heading, in
+            the search (default 0.1).
 
     In keys: ``(group, key)`` for group ``"leader"``, ``"followers"`` and key ``"position"``
     ``[B, n, 2]`` (world frame, m), ``"heading"`` ``[B, n, 1]`` (rad), ``"speed"`` ``[B, n, 1]``
