@@ -87,8 +87,6 @@ class FormationEnv(EnvBase):
         torch.Size([8, 2, 29])
     """
 
-    _batch_locked = True
-
     def __init__(
         self,
         formation: Formation | str = "paper-3",
@@ -469,11 +467,6 @@ class FormationEnv(EnvBase):
         td["leader"].batch_size = torch.Size([b, 1])
         td["followers"].batch_size = torch.Size([b, n_f])
         return td
-
-    # ------------------------------------------------------------------ helpers
-    def state_dict_layouts(self) -> torch.Tensor:
-        """The current obstacle layouts, ``(num_envs, M, 3)`` (a copy)."""
-        return self.obstacles.clone()
 
     def __repr__(self) -> str:
         return (
