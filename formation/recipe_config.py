@@ -74,6 +74,7 @@ class EvalSection:
     interval_frames: int = MISSING
     num_layouts_during_training: int = MISSING
     use_best: bool = MISSING
+    selection_error_weight: float = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

@@ -127,11 +127,11 @@ def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
     )
     settled = result["formation_error"]["overall"]["settled_rel"]
     settled = 1.0 if settled is None else min(1.0, settled)
-    # success first; the settled slot error (a share of d) breaks ties
+    # success, less a weight times the settled slot error (a share of d)
     return {
         "success": result["success_rate"],
         "settled_error": settled,
-        "score": result["success_rate"] - 0.1 * settled,
+        "score": result["success_rate"] - cfg.eval.selection_error_weight * settled,
     }
 
 
