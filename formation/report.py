@@ -174,31 +174,22 @@ def write_report(
             "",
         ]
 
-    results = []
-    for name in cfg.eval.formations:
-        results.append(
-            evaluate(
-                str(checkpoint),
-                name,
-                config=env_config,
-                num_layouts=cfg.eval.num_layouts,
-                device=cfg.device,
-                formation_name=name,
-                policy_name="ddpg",
-            )
+    policies = {"ddpg": str(checkpoint)}
+    if cfg.eval.compare_classical:
+        policies["classical"] = "classical"
+    results = [
+        evaluate(
+            spec,
+            name,
+            config=env_config,
+            num_layouts=cfg.eval.num_layouts,
+            device=cfg.device,
+            formation_name=name,
+            policy_name=label,
         )
-        if cfg.eval.compare_classical:
-            results.append(
-                evaluate(
-                    "classical",
-                    name,
-                    config=env_config,
-                    num_layouts=cfg.eval.num_layouts,
-                    device=cfg.device,
-                    formation_name=name,
-                    policy_name="classical",
-                )
-            )
+        for name in cfg.eval.formations
+        for label, spec in policies.items()
+    ]
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
     (out / "results.md").write_text(table)
