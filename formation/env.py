@@ -28,6 +28,7 @@ from formation.observations import (
     leader_observation_size,
     neighbour_features,
     obstacle_features,
+    obstacle_offsets,
 )
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS, follower_terms, leader_terms
 from formation.scenario import (
@@ -307,7 +308,8 @@ class FormationEnv(EnvBase):
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
-        vehicle_event = self._collisions(old_pos, pos)  # (B, n), 0 or a collision code
+        offsets = obstacle_offsets(pos, self.obstacles)
+        vehicle_event = self._collisions(old_pos, pos, offsets[1])  # (B, n), 0 or a code
         collided = vehicle_event > 0
         after = planar_norm(self.target - pos[:, 0])
         reached = (after <= cfg.target_radius) & ~collided[:, 0]
@@ -322,7 +324,7 @@ class FormationEnv(EnvBase):
 
         slots = self.formation_slots()
         terms = self._reward_terms(slots, before, after, reached, collided)
-        return self._observe(vehicle_event, root_event, terms, slots)
+        return self._observe(vehicle_event, root_event, terms, slots, offsets)
 
     # ------------------------------------------------------------------ pieces of a step
     def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
@@ -336,13 +338,19 @@ class FormationEnv(EnvBase):
             if not torch.isfinite(a).all():
                 raise ValueError(f"({name!r}, 'action') contains NaN or infinite values")
 
-    def _collisions(self, old_pos: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none)."""
+    def _collisions(
+        self, old_pos: torch.Tensor, pos: torch.Tensor, centre_distance: torch.Tensor
+    ) -> torch.Tensor:
+        """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none).
+
+        ``centre_distance``: ``(B, n, M)`` from each vehicle's new position to each obstacle
+        centre, m.
+        """
         cfg = self.config
         r = cfg.vehicle_radius
         centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
         reach = (radii + r).unsqueeze(1)  # (B, 1, M)
-        at_next = (torch.cdist(pos, centres) < reach).any(-1)
+        at_next = (centre_distance < reach).any(-1)
         along = (segment_point_distance(old_pos, pos, centres) < reach).any(-1)
         gap = closest_approach_distance(old_pos, pos)
         gap = gap + torch.eye(self.num_vehicles, device=self.device) * 1e9
@@ -385,6 +393,7 @@ class FormationEnv(EnvBase):
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
         slots: torch.Tensor | None = None,
+        offsets: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> TensorDictBase:
         cfg, b, n_f = self.config, self.num_envs, self.num_followers
         pos, heading, speed = self.position, self.heading, self.speed
@@ -392,7 +401,7 @@ class FormationEnv(EnvBase):
         if slots is None:
             slots = self.formation_slots()
         slot_vec = slots - pos[:, 1:]
-        obstacle_block = obstacle_features(pos, heading, self.obstacles, cfg)
+        obstacle_block = obstacle_features(pos, heading, self.obstacles, cfg, offsets)
         leader_obs = leader_observation(
             pos[:, :1],
             heading[:, :1],

@@ -13,6 +13,7 @@ from formation.config import EnvConfig
 from formation.geometry import nearest_k, planar_norm, to_body_frame
 
 __all__ = [
+    "obstacle_offsets",
     "obstacle_features",
     "neighbour_features",
     "leader_observation",
@@ -47,8 +48,29 @@ def _gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.gather(values, -2, index.unsqueeze(-1).expand(*index.shape, values.shape[-1]))
 
 
+def obstacle_offsets(
+    position: torch.Tensor, obstacles: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every vehicle's offset to every obstacle centre, and its length.
+
+    Args:
+        position: ``(B, n, 2)`` world frame, m.
+        obstacles: ``(B, M, 3)`` discs ``(x, y, r)``, m.
+
+    Returns:
+        ``(rel, distance)``: ``(B, n, M, 2)`` world frame and ``(B, n, M)``, m. The env computes
+        them once per step for both the collision test and the observations.
+    """
+    rel = obstacles[:, None, :, :2] - position[:, :, None, :]
+    return rel, planar_norm(rel)
+
+
 def obstacle_features(
-    position: torch.Tensor, heading: torch.Tensor, obstacles: torch.Tensor, config: EnvConfig
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    obstacles: torch.Tensor,
+    config: EnvConfig,
+    offsets: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """The nearest ``num_sensed_obstacles`` obstacles within range, nearest surface first.
 
@@ -56,14 +78,15 @@ def obstacle_features(
         position: ``(B, n, 2)`` world frame, m.
         heading: ``(B, n)`` rad.
         obstacles: ``(B, M, 3)`` discs ``(x, y, r)``, m.
+        offsets: :func:`obstacle_offsets` of these positions, when already computed.
 
     Returns:
         ``(B, n, K * 4)``; an empty entry ("nothing there") is ``(0, 0, 1, 0)``.
     """
     rng = config.sensing_range
-    rel = obstacles[:, None, :, :2] - position[:, :, None, :]  # (B, n, M, 2)
+    rel, centre_distance = offsets if offsets is not None else obstacle_offsets(position, obstacles)
     radius = obstacles[:, None, :, 2].expand(rel.shape[:-1])
-    surface = planar_norm(rel) - radius
+    surface = centre_distance - radius
     valid = (surface < rng) & (radius > 0)
     index, found = nearest_k(surface, config.num_sensed_obstacles, valid)
     rel_body = to_body_frame(_gather(rel, index), heading.unsqueeze(-1))
