@@ -20,15 +20,20 @@ from torchrl.envs import EnvBase
 from formation.config import EnvConfig
 from formation.dynamics import unicycle_step
 from formation.events import Event
-from formation.geometry import closest_approach_distance, planar_norm, segment_point_distance
+from formation.geometry import (
+    closest_approach_distance_sq,
+    planar_norm,
+    segment_point_distance_sq,
+)
 from formation.observations import (
     follower_observation,
     follower_observation_size,
     leader_observation,
     leader_observation_size,
     neighbour_features,
-    obstacle_features,
     obstacle_offsets,
+    pairwise_offsets,
+    sense_obstacles,
 )
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS, follower_terms, leader_terms
 from formation.scenario import (
@@ -152,6 +157,13 @@ class FormationEnv(EnvBase):
         self.slot_bearing = self.formation.bearings.to(dev)
         self.half_width = torch.tensor(self.formation.half_width(), device=dev)
         n = self.num_vehicles
+        # vehicle pairs (i < j) for the collision test, and which vehicles each pair involves
+        self._pair_i, self._pair_j = torch.triu_indices(n, n, 1, device=dev)
+        self._pair_flat = self._pair_i * n + self._pair_j
+        self._pair_members = torch.zeros(self._pair_i.numel(), n, device=dev)
+        pairs = torch.arange(self._pair_i.numel(), device=dev)
+        self._pair_members[pairs, self._pair_i] = 1.0
+        self._pair_members[pairs, self._pair_j] = 1.0
         self.max_turn_rate = torch.full((n,), cfg.follower_max_turn_rate, device=dev)
         self.max_turn_rate[0] = cfg.leader_max_turn_rate
         self.v_min = torch.full((n,), cfg.follower_min_speed, device=dev)
@@ -268,8 +280,19 @@ class FormationEnv(EnvBase):
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         mask = mask.reshape(self.num_envs)
         self._reset_envs(mask)
-        zeros = torch.zeros(self.num_envs, self.num_vehicles, dtype=torch.int64, device=self.device)
-        return self._observe(zeros, zeros[:, 0], terms=None)
+        if bool(mask.all()):
+            zeros = torch.zeros(
+                self.num_envs, self.num_vehicles, dtype=torch.int64, device=self.device
+            )
+            return self._observe(zeros, zeros[:, 0], terms=None)
+        # A partial reset: EnvBase.reset keeps the other envs' entries from its input and takes
+        # only the reset envs' from this output, so only those are computed; every other row
+        # repeats the first reset env's (it is never read).
+        envs = mask.nonzero().squeeze(-1)
+        zeros = torch.zeros(envs.numel(), self.num_vehicles, dtype=torch.int64, device=self.device)
+        observed = self._observe(zeros, zeros[:, 0], terms=None, envs=envs)
+        rows = (torch.cumsum(mask, 0) - 1).clamp_min(0)  # env -> its row in `observed`
+        return observed[rows]
 
     def _reset_envs(self, mask: torch.Tensor) -> None:
         cfg = self.config
@@ -308,15 +331,19 @@ class FormationEnv(EnvBase):
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
-        offsets = obstacle_offsets(pos, self.obstacles)
-        vehicle_event = self._collisions(old_pos, pos, offsets[1])  # (B, n), 0 or a code
+        obstacle_block, nearest_surface = sense_obstacles(
+            pos, heading, self.obstacles, cfg, obstacle_offsets(pos, self.obstacles)
+        )
+        pairwise = pairwise_offsets(pos)
+        vehicle_event = self._collisions(old_pos, pos, nearest_surface, pairwise)  # 0 or a code
         collided = vehicle_event > 0
         after = planar_norm(self.target - pos[:, 0])
         reached = (after <= cfg.target_radius) & ~collided[:, 0]
         vehicle_event[:, 0] = torch.where(reached, Event.GOAL, vehicle_event[:, 0])
 
         any_collision = collided.any(-1)
-        worst = torch.where(collided, vehicle_event, torch.full_like(vehicle_event, 99)).amin(-1)
+        # the highest-priority (lowest) collision code of each env; a float reduction is faster
+        worst = torch.where(collided, vehicle_event, 99).to(torch.float32).amin(-1).long()
         root_event = torch.where(any_collision, worst, torch.zeros_like(worst))
         root_event = torch.where(~any_collision & reached, Event.GOAL, root_event)
         timeout = (self.step_count >= cfg.max_steps) & (root_event == Event.NONE)
@@ -324,7 +351,7 @@ class FormationEnv(EnvBase):
 
         slots = self.formation_slots()
         terms = self._reward_terms(slots, before, after, reached, collided)
-        return self._observe(vehicle_event, root_event, terms, slots, offsets)
+        return self._observe(vehicle_event, root_event, terms, slots, obstacle_block, pairwise)
 
     # ------------------------------------------------------------------ pieces of a step
     def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
@@ -335,26 +362,40 @@ class FormationEnv(EnvBase):
                     f"({name!r}, 'action') must have shape {expected} (num_envs, vehicles, "
                     f"{'omega' if width == 1 else 'omega, a'}), got {tuple(a.shape)}"
                 )
-            if not torch.isfinite(a).all():
+            if a.numel() and not torch.isfinite(a.abs().amax()):  # amax propagates NaN
                 raise ValueError(f"({name!r}, 'action') contains NaN or infinite values")
 
     def _collisions(
-        self, old_pos: torch.Tensor, pos: torch.Tensor, centre_distance: torch.Tensor
+        self,
+        old_pos: torch.Tensor,
+        pos: torch.Tensor,
+        nearest_surface: torch.Tensor,
+        pairwise: tuple[torch.Tensor, torch.Tensor],
     ) -> torch.Tensor:
         """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none).
 
-        ``centre_distance``: ``(B, n, M)`` from each vehicle's new position to each obstacle
-        centre, m.
+        Args:
+            old_pos, pos: ``(B, n, 2)`` positions before and after the step, m.
+            nearest_surface: ``(B, n)`` from each vehicle's new position to the nearest
+                obstacle surface, m (:func:`~formation.observations.sense_obstacles`).
+            pairwise: :func:`~formation.observations.pairwise_offsets` of ``pos``.
         """
         cfg = self.config
         r = cfg.vehicle_radius
         centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
         reach = (radii + r).unsqueeze(1)  # (B, 1, M)
-        at_next = (centre_distance < reach).any(-1)
-        along = (segment_point_distance(old_pos, pos, centres) < reach).any(-1)
-        gap = closest_approach_distance(old_pos, pos)
-        gap = gap + torch.eye(self.num_vehicles, device=self.device) * 1e9
-        hit_vehicle = (gap < 2 * r).any(-1)
+        at_next = nearest_surface < r
+        along = (segment_point_distance_sq(old_pos, pos, centres) < reach * reach).any(-1)
+        i, j, flat = self._pair_i, self._pair_j, self._pair_flat
+        x0, y0 = old_pos[..., 0], old_pos[..., 1]
+        gap_sq = closest_approach_distance_sq(  # (B, pairs)
+            x0.index_select(1, i) - x0.index_select(1, j),
+            y0.index_select(1, i) - y0.index_select(1, j),
+            pairwise[0].flatten(1).index_select(1, flat),
+            pairwise[1].flatten(1).index_select(1, flat),
+        )
+        hit_pair = (gap_sq < 4 * r * r).to(pos.dtype)
+        hit_vehicle = (hit_pair @ self._pair_members) > 0
         outside = (pos.abs() > cfg.map_half_size - r).any(-1)
         code = torch.zeros_like(self.step_count).unsqueeze(-1).expand_as(at_next).clone()
         for event, hit in (
@@ -371,7 +412,7 @@ class FormationEnv(EnvBase):
     ) -> dict[str, dict[str, torch.Tensor]]:
         cfg = self.config
         error = planar_norm(slots - self.position[:, 1:])
-        heading_error = self.heading[:, self.parent_index] - self.heading[:, 1:]
+        heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         lead = leader_terms(before, after, reached, collided[:, 0], turn, cfg)
         follow = follower_terms(error, self.slot_distance, heading_error, collided[:, 1:], cfg)
@@ -380,12 +421,20 @@ class FormationEnv(EnvBase):
             "followers": {k: v.unsqueeze(-1) for k, v in follow.items()},
         }
 
-    def formation_slots(self) -> torch.Tensor:
-        """Followers' desired positions from the current poses, ``(B, N, 2)`` world frame, m."""
+    def formation_slots(
+        self, position: torch.Tensor | None = None, heading: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Followers' desired positions, ``(B, N, 2)`` world frame, m.
+
+        Args:
+            position: ``(B, n, 2)`` m, heading: ``(B, n)`` rad; default: the current state.
+        """
+        position = self.position if position is None else position
+        heading = self.heading if heading is None else heading
         idx = self.parent_index
-        angle = self.heading[:, idx] + self.slot_bearing
+        angle = heading.index_select(1, idx) + self.slot_bearing
         offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
-        return self.position[:, idx] + self.slot_distance.unsqueeze(-1) * offset
+        return position.index_select(1, idx) + self.slot_distance.unsqueeze(-1) * offset
 
     def _observe(
         self,
@@ -393,15 +442,24 @@ class FormationEnv(EnvBase):
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
         slots: torch.Tensor | None = None,
-        offsets: tuple[torch.Tensor, torch.Tensor] | None = None,
+        obstacle_block: torch.Tensor | None = None,
+        pairwise: tuple[torch.Tensor, torch.Tensor] | None = None,
+        envs: torch.Tensor | None = None,
     ) -> TensorDictBase:
-        cfg, b, n_f = self.config, self.num_envs, self.num_followers
+        """The TensorDict of the current state; of the envs ``envs`` (indices) only if given."""
+        cfg, n_f = self.config, self.num_followers
         pos, heading, speed = self.position, self.heading, self.speed
+        turn_rate, obstacles, step_count = self.turn_rate, self.obstacles, self.step_count
+        if envs is not None:
+            pos, heading, speed, turn_rate = pos[envs], heading[envs], speed[envs], turn_rate[envs]
+            obstacles, step_count = obstacles[envs], step_count[envs]
+        b = pos.shape[0]
         idx = self.parent_index
         if slots is None:
-            slots = self.formation_slots()
+            slots = self.formation_slots(pos, heading)
         slot_vec = slots - pos[:, 1:]
-        obstacle_block = obstacle_features(pos, heading, self.obstacles, cfg, offsets)
+        if obstacle_block is None:
+            obstacle_block = sense_obstacles(pos, heading, obstacles, cfg)[0]
         leader_obs = leader_observation(
             pos[:, :1],
             heading[:, :1],
@@ -415,12 +473,12 @@ class FormationEnv(EnvBase):
             slot_vec,
             heading[:, 1:],
             speed[:, 1:],
-            heading[:, idx],
-            speed[:, idx],
-            self.turn_rate[:, idx] / self.max_turn_rate[idx],
+            heading.index_select(1, idx),
+            speed.index_select(1, idx),
+            turn_rate.index_select(1, idx) / self.max_turn_rate[idx],
             self.slot_distance,
             obstacle_block[:, 1:],
-            neighbour_features(pos, heading, cfg),
+            neighbour_features(pos, heading, cfg, pairwise),
             cfg,
         )
         ended = root_event != Event.NONE
@@ -464,18 +522,19 @@ class FormationEnv(EnvBase):
                 "truncated": truncated[:, 1:],
             },
             "event": root_event.view(b, 1),
-            "step_count": self.step_count.view(b, 1),
+            "step_count": step_count.view(b, 1),
             "done": root_done,
             "terminated": root_terminated,
             "truncated": root_done & ~root_terminated,
         }
-        if is_step:
-            out["leader"]["reward"] = sum(terms["leader"].values())
-            out["followers"]["reward"] = sum(terms["followers"].values())
-        td = TensorDict(out, batch_size=self.batch_size, device=self.device)
-        td["leader"].batch_size = torch.Size([b, 1])
-        td["followers"].batch_size = torch.Size([b, n_f])
-        return td
+        for group, size in (("leader", 1), ("followers", n_f)):
+            entries = out[group]
+            if is_step:
+                entries["reward"] = sum(terms[group].values())
+            shape = torch.Size([b, size])
+            entries["reward_terms"] = TensorDict(entries["reward_terms"], batch_size=shape)
+            out[group] = TensorDict(entries, batch_size=shape)
+        return TensorDict(out, batch_size=torch.Size([b]), device=self.device)
 
     def __repr__(self) -> str:
         return (

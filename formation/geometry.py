@@ -11,15 +11,26 @@ import torch
 __all__ = [
     "planar_norm",
     "to_body_frame",
+    "body_components",
     "segment_point_distance",
+    "segment_point_distance_sq",
     "closest_approach_distance",
+    "closest_approach_distance_sq",
     "nearest_k",
+    "smallest_k",
 ]
+
+# Performance notes for the CPU kernels these functions run on (measured at 1024 envs x 9
+# vehicles, torch 2.14): ops over a last axis of size 2 (stack(..., -1), norms, hypot of strided
+# views) and torch.where / masked_fill over large tensors are several times slower than
+# component-wise arithmetic on contiguous (*batch, n, m) tensors, so the hot paths below keep x
+# and y apart and compare squared distances.
 
 
 def planar_norm(vectors: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     """Length of ``(*batch, 2)`` vectors (faster than a norm over a last axis of size 2)."""
-    out = torch.hypot(vectors[..., 0], vectors[..., 1])
+    x, y = vectors[..., 0], vectors[..., 1]
+    out = torch.addcmul(x * x, y, y).sqrt_()
     return out.unsqueeze(-1) if keepdim else out
 
 
@@ -33,9 +44,20 @@ def to_body_frame(vectors: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(*batch, 2)``: (forward, left) components.
     """
-    c, s = torch.cos(heading), torch.sin(heading)
-    x, y = vectors[..., 0], vectors[..., 1]
-    return torch.stack((c * x + s * y, -s * x + c * y), dim=-1)
+    forward, left = body_components(
+        vectors[..., 0], vectors[..., 1], torch.cos(heading), torch.sin(heading)
+    )
+    return torch.stack((forward, left), dim=-1)
+
+
+def body_components(
+    x: torch.Tensor, y: torch.Tensor, cos_heading: torch.Tensor, sin_heading: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`to_body_frame` on separate components: world ``(x, y)`` to ``(forward, left)``.
+
+    ``cos_heading`` and ``sin_heading`` broadcast against ``x`` and ``y``.
+    """
+    return x * cos_heading + y * sin_heading, y * cos_heading - x * sin_heading
 
 
 def segment_point_distance(
@@ -52,14 +74,21 @@ def segment_point_distance(
         ``(*batch, n, m)`` the shortest distance from point ``j`` to segment ``i``, m. A segment
         of zero length is its start point.
     """
-    # Component-wise: a norm or a sum over a last axis of size 2 is much slower than this.
+    return segment_point_distance_sq(start, end, points).sqrt_()
+
+
+def segment_point_distance_sq(
+    start: torch.Tensor, end: torch.Tensor, points: torch.Tensor
+) -> torch.Tensor:
+    """The square of :func:`segment_point_distance`, m^2 (cheaper, for comparisons)."""
     sx = (end[..., 0] - start[..., 0]).unsqueeze(-1)  # (*b, n, 1)
     sy = (end[..., 1] - start[..., 1]).unsqueeze(-1)
     rx = points[..., 0].unsqueeze(-2) - start[..., 0].unsqueeze(-1)  # (*b, n, m)
     ry = points[..., 1].unsqueeze(-2) - start[..., 1].unsqueeze(-1)
-    length_sq = (sx * sx + sy * sy).clamp_min(1e-12)
-    t = ((rx * sx + ry * sy) / length_sq).clamp(0.0, 1.0)
-    return torch.hypot(rx - t * sx, ry - t * sy)
+    length_sq = torch.addcmul(sx * sx, sy, sy).clamp_min_(1e-12)
+    t = (torch.addcmul(rx * sx, ry, sy) / length_sq).clamp_(0.0, 1.0)
+    gx, gy = rx - t * sx, ry - t * sy
+    return torch.addcmul(gx * gx, gy, gy)
 
 
 def closest_approach_distance(start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
@@ -75,19 +104,35 @@ def closest_approach_distance(start: torch.Tensor, end: torch.Tensor) -> torch.T
     Returns:
         ``(*batch, n, n)`` symmetric, with the diagonal equal to 0.
     """
-    x0, y0 = start[..., 0], start[..., 1]
-    rx = x0.unsqueeze(-1) - x0.unsqueeze(-2)  # (*b, n, n) p_i - p_j at t=0
+    x0, y0, x1, y1 = start[..., 0], start[..., 1], end[..., 0], end[..., 1]
+    ex = x1.unsqueeze(-1) - x1.unsqueeze(-2)
+    ey = y1.unsqueeze(-1) - y1.unsqueeze(-2)
+    rx = x0.unsqueeze(-1) - x0.unsqueeze(-2)
     ry = y0.unsqueeze(-1) - y0.unsqueeze(-2)
-    x1, y1 = end[..., 0], end[..., 1]
-    dx = (x1.unsqueeze(-1) - x1.unsqueeze(-2)) - rx  # change of p_i - p_j over the step
-    dy = (y1.unsqueeze(-1) - y1.unsqueeze(-2)) - ry
-    drift_sq = (dx * dx + dy * dy).clamp_min(1e-12)
-    t = (-(rx * dx + ry * dy) / drift_sq).clamp(0.0, 1.0)
-    return torch.hypot(rx + t * dx, ry + t * dy)
+    return closest_approach_distance_sq(rx, ry, ex, ey).sqrt_()
+
+
+def closest_approach_distance_sq(
+    rx: torch.Tensor, ry: torch.Tensor, ex: torch.Tensor, ey: torch.Tensor
+) -> torch.Tensor:
+    """Squared closest approach of pairs from their offsets at the start and end of the step.
+
+    Args:
+        rx, ry: ``p_i - p_j`` at the start of the step, any shape, m.
+        ex, ey: ``p_i - p_j`` at the end of the step, the same shape, m.
+
+    Returns:
+        ``min over t in [0, 1]`` of ``|(r + t (e - r))|^2``, m^2, the same shape.
+    """
+    dx, dy = ex - rx, ey - ry  # change of p_i - p_j over the step
+    drift_sq = torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12)
+    t = (torch.addcmul(rx * dx, ry, dy) / drift_sq).neg_().clamp_(0.0, 1.0)
+    gx, gy = torch.addcmul(rx, t, dx), torch.addcmul(ry, t, dy)
+    return torch.addcmul(gx * gx, gy, gy)
 
 
 def nearest_k(
-    distance: torch.Tensor, k: int, valid: torch.Tensor
+    distance: torch.Tensor, k: int, valid: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of the ``k`` smallest valid distances along the last axis, nearest first.
 
@@ -95,17 +140,41 @@ def nearest_k(
         distance: ``(*batch, m)``.
         k: how many to select; when ``m < k`` the result is padded with invalid entries.
         valid: ``(*batch, m)`` bool, False for entries that must not be selected (out of range,
-            inactive, the vehicle itself).
+            inactive, the vehicle itself); None: every finite entry is valid.
 
     Returns:
         ``(index, found)``: ``(*batch, k)`` long indices into the last axis (0 where nothing was
         found) and ``(*batch, k)`` bool, True where a valid entry was selected.
     """
-    masked = torch.where(valid, distance, torch.full_like(distance, float("inf")))
+    masked = distance if valid is None else distance.masked_fill(~valid, float("inf"))
     m = masked.shape[-1]
     if m < k:
         pad = masked.new_full((*masked.shape[:-1], k - m), float("inf"))
         masked = torch.cat((masked, pad), dim=-1)
-    values, index = torch.topk(masked, k, dim=-1, largest=False, sorted=True)
+    values, index = smallest_k(masked, k)
     found = torch.isfinite(values)
     return torch.where(found, index, torch.zeros_like(index)).clamp_max(m - 1), found
+
+
+def smallest_k(values: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` smallest entries along the last axis, ascending, and their indices.
+
+    Faster than ``torch.topk`` for short rows on CPU: repeated ``min`` for ``k <= 2``, an
+    ``argsort`` otherwise. Which of two equal entries comes first is not specified (but is
+    deterministic).
+
+    Args:
+        values: ``(*batch, m)`` with ``m >= k``.
+
+    Returns:
+        ``(values, index)``: ``(*batch, k)`` each.
+    """
+    if k <= 2:
+        first, i = values.min(-1, keepdim=True)
+        if k == 1:
+            return first, i
+        rest = values.scatter(-1, i, float("inf"))
+        second, j = rest.min(-1, keepdim=True)
+        return torch.cat((first, second), -1), torch.cat((i, j), -1)
+    index = torch.argsort(values, dim=-1)[..., :k]
+    return torch.gather(values, -1, index), index

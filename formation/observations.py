@@ -7,14 +7,19 @@ other vehicles, so one follower policy fits every formation.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from formation.config import EnvConfig
-from formation.geometry import nearest_k, planar_norm, to_body_frame
+from formation.geometry import body_components, smallest_k
 
 __all__ = [
+    "ObstacleOffsets",
     "obstacle_offsets",
+    "pairwise_offsets",
     "obstacle_features",
+    "sense_obstacles",
     "neighbour_features",
     "leader_observation",
     "follower_observation",
@@ -43,14 +48,15 @@ def follower_observation_size(config: EnvConfig) -> int:
     )
 
 
-def _gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values (*b, n, m, f), index (*b, n, k) -> (*b, n, k, f)."""
-    return torch.gather(values, -2, index.unsqueeze(-1).expand(*index.shape, values.shape[-1]))
+class ObstacleOffsets(NamedTuple):
+    """Every vehicle's offset to every obstacle centre: ``(B, n, M)`` each, world frame, m."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    distance: torch.Tensor
 
 
-def obstacle_offsets(
-    position: torch.Tensor, obstacles: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def obstacle_offsets(position: torch.Tensor, obstacles: torch.Tensor) -> ObstacleOffsets:
     """Every vehicle's offset to every obstacle centre, and its length.
 
     Args:
@@ -58,11 +64,20 @@ def obstacle_offsets(
         obstacles: ``(B, M, 3)`` discs ``(x, y, r)``, m.
 
     Returns:
-        ``(rel, distance)``: ``(B, n, M, 2)`` world frame and ``(B, n, M)``, m. The env computes
-        them once per step for both the collision test and the observations.
+        :class:`ObstacleOffsets`, ``(B, n, M)`` tensors. The env computes them once per step for
+        both the collision test and the observations.
     """
-    rel = obstacles[:, None, :, :2] - position[:, :, None, :]
-    return rel, planar_norm(rel)
+    x = obstacles[:, None, :, 0] - position[:, :, 0, None]
+    y = obstacles[:, None, :, 1] - position[:, :, 1, None]
+    return ObstacleOffsets(x, y, torch.addcmul(x * x, y, y).sqrt_())
+
+
+def _pad_last(values: torch.Tensor, k: int) -> torch.Tensor:
+    """Pads the last axis with +inf up to ``k`` entries."""
+    m = values.shape[-1]
+    if m >= k:
+        return values
+    return torch.cat((values, values.new_full((*values.shape[:-1], k - m), float("inf"))), -1)
 
 
 def obstacle_features(
@@ -70,9 +85,12 @@ def obstacle_features(
     heading: torch.Tensor,
     obstacles: torch.Tensor,
     config: EnvConfig,
-    offsets: tuple[torch.Tensor, torch.Tensor] | None = None,
+    offsets: ObstacleOffsets | None = None,
 ) -> torch.Tensor:
-    """The nearest ``num_sensed_obstacles`` obstacles within range, nearest surface first.
+    """The nearest ``K = num_sensed_obstacles`` obstacles within range, nearest surface first.
+
+    Inactive discs (padding, cleared starts) lie far beyond the sensing range
+    (:data:`formation.scenario.INACTIVE`), so they are never sensed.
 
     Args:
         position: ``(B, n, 2)`` world frame, m.
@@ -81,52 +99,95 @@ def obstacle_features(
         offsets: :func:`obstacle_offsets` of these positions, when already computed.
 
     Returns:
-        ``(B, n, K * 4)``; an empty entry ("nothing there") is ``(0, 0, 1, 0)``.
+        ``(B, n, 4 K)``, feature by feature, each over the K obstacles nearest first: K forward
+        and K left components of the centre in the body frame / range, K surface distances /
+        range, K radii / range. An empty entry ("nothing there") is forward 0, left 0,
+        surface 1, radius 0.
     """
-    rng = config.sensing_range
-    rel, centre_distance = offsets if offsets is not None else obstacle_offsets(position, obstacles)
-    radius = obstacles[:, None, :, 2].expand(rel.shape[:-1])
-    surface = centre_distance - radius
-    valid = (surface < rng) & (radius > 0)
-    index, found = nearest_k(surface, config.num_sensed_obstacles, valid)
-    rel_body = to_body_frame(_gather(rel, index), heading.unsqueeze(-1))
-    feats = torch.cat(
+    return sense_obstacles(position, heading, obstacles, config, offsets)[0]
+
+
+def sense_obstacles(
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    obstacles: torch.Tensor,
+    config: EnvConfig,
+    offsets: ObstacleOffsets | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`obstacle_features` and each vehicle's distance to the nearest obstacle surface.
+
+    Returns:
+        ``(block, nearest)``: ``(B, n, 4 K)`` as :func:`obstacle_features`, and ``(B, n)`` the
+        distance from each vehicle's position to the nearest disc surface, m (negative inside a
+        disc; the env's collision test reuses it).
+    """
+    rng, k = config.sensing_range, config.num_sensed_obstacles
+    off = offsets if offsets is not None else obstacle_offsets(position, obstacles)
+    radius = obstacles[:, None, :, 2].expand(off.distance.shape)
+    surface, index = smallest_k(_pad_last(off.distance - radius, k), k)
+    index = index.clamp_max(radius.shape[-1] - 1)
+    scale = (surface < rng).to(surface.dtype) / rng  # 0 where nothing is sensed
+    forward, left = body_components(
+        torch.gather(off.x, -1, index),
+        torch.gather(off.y, -1, index),
+        torch.cos(heading).unsqueeze(-1),
+        torch.sin(heading).unsqueeze(-1),
+    )
+    block = torch.cat(
         (
-            rel_body / rng,
-            torch.gather(surface, -1, index).unsqueeze(-1) / rng,
-            torch.gather(radius, -1, index).unsqueeze(-1) / rng,
+            forward * scale,
+            left * scale,
+            surface.clamp_max(rng) / rng,
+            torch.gather(radius, -1, index) * scale,
         ),
         dim=-1,
     )
-    empty = feats.new_tensor([0.0, 0.0, 1.0, 0.0])
-    feats = torch.where(found.unsqueeze(-1), feats, empty)
-    return feats.flatten(-2)
+    return block, surface[..., 0]
+
+
+def pairwise_offsets(position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``p_i - p_j`` for every pair of vehicles: ``(x, y)``, ``(B, n, n)`` each, m."""
+    x, y = position[..., 0], position[..., 1]
+    return x.unsqueeze(-1) - x.unsqueeze(-2), y.unsqueeze(-1) - y.unsqueeze(-2)
 
 
 def neighbour_features(
-    position: torch.Tensor, heading: torch.Tensor, config: EnvConfig
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    config: EnvConfig,
+    pairwise: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
-    """Every follower's nearest ``num_sensed_neighbours`` other vehicles within range.
+    """Every follower's nearest ``K' = num_sensed_neighbours`` other vehicles within range.
 
     Args:
         position: ``(B, n, 2)`` all vehicles, the leader first, m.
         heading: ``(B, n)`` rad.
+        pairwise: :func:`pairwise_offsets` of these positions, when already computed.
 
     Returns:
-        ``(B, n - 1, K * 3)`` for the followers; an empty entry is ``(0, 0, 1)``.
+        ``(B, n - 1, 3 K')`` for the followers, feature by feature, each over the K' nearest
+        vehicles nearest first: K' forward and K' left components of their position relative
+        to the follower in its body frame / range, K' distances / range. An empty entry is
+        forward 0, left 0, distance 1.
     """
-    rng = config.sensing_range
+    rng, k = config.sensing_range, config.num_sensed_neighbours
     n = position.shape[-2]
-    own = position[:, 1:]  # followers
-    rel = position[:, None, :, :] - own[:, :, None, :]  # (B, N, n, 2)
-    dist = planar_norm(rel)
-    not_self = torch.ones(n - 1, n, dtype=torch.bool, device=position.device)
-    not_self[torch.arange(n - 1), torch.arange(1, n)] = False
-    index, found = nearest_k(dist, config.num_sensed_neighbours, not_self & (dist < rng))
-    rel_body = to_body_frame(_gather(rel, index), heading[:, 1:].unsqueeze(-1))
-    feats = torch.cat((rel_body / rng, torch.gather(dist, -1, index).unsqueeze(-1) / rng), dim=-1)
-    feats = torch.where(found.unsqueeze(-1), feats, feats.new_tensor([0.0, 0.0, 1.0]))
-    return feats.flatten(-2)
+    px, py = pairwise if pairwise is not None else pairwise_offsets(position)
+    px, py = px[:, 1:], py[:, 1:]  # rows: followers; p_follower - p_other
+    itself = torch.zeros(n - 1, n, dtype=position.dtype, device=position.device)
+    itself[torch.arange(n - 1), torch.arange(1, n)] = float("inf")
+    dist_sq, index = smallest_k(_pad_last(torch.addcmul(px * px, py, py) + itself, k), k)
+    index = index.clamp_max(n - 1)
+    found = dist_sq < rng * rng
+    scale = found.to(position.dtype) / -rng  # relative position = p_other - p_follower
+    forward, left = body_components(
+        torch.gather(px, -1, index),
+        torch.gather(py, -1, index),
+        torch.cos(heading[:, 1:]).unsqueeze(-1),
+        torch.sin(heading[:, 1:]).unsqueeze(-1),
+    )
+    distance = dist_sq.sqrt().clamp_max(rng) / rng
+    return torch.cat((forward * scale, left * scale, distance), dim=-1)
 
 
 def leader_observation(
@@ -150,8 +211,9 @@ def leader_observation(
         ``(B, 1, leader_observation_size(config))``.
     """
     to_target = target - position
-    dist = planar_norm(to_target)
-    bearing = torch.atan2(to_target[..., 1], to_target[..., 0]) - heading
+    dx, dy = to_target[..., 0], to_target[..., 1]
+    dist = torch.addcmul(dx * dx, dy, dy).sqrt_()
+    bearing = torch.atan2(dy, dx) - heading
     parts = [
         (dist / initial_distance).unsqueeze(-1),
         torch.sin(bearing).unsqueeze(-1),
@@ -190,19 +252,22 @@ def follower_observation(
     """
     vmax = config.follower_max_speed
     rel_heading = parent_heading - heading
-    err_m = to_body_frame(slot_error_world, heading)
-    err_body = err_m / distance.unsqueeze(-1)
-    scalars = torch.stack(
-        (
-            torch.sin(rel_heading),
-            torch.cos(rel_heading),
-            (parent_speed - speed) / vmax,
-            speed / vmax,
-            parent_turn_fraction,
-        ),
-        dim=-1,
+    forward, left = body_components(
+        slot_error_world[..., 0], slot_error_world[..., 1], torch.cos(heading), torch.sin(heading)
     )
-    parts = [err_body, scalars, obstacle_block, neighbour_block]
+    parts = [
+        forward / distance,
+        left / distance,
+        torch.sin(rel_heading),
+        torch.cos(rel_heading),
+        (parent_speed - speed) / vmax,
+        speed / vmax,
+        parent_turn_fraction,
+    ]
+    parts = [p.unsqueeze(-1) for p in parts] + [obstacle_block, neighbour_block]
     if config.slot_error_scale > 0:  # last, so that the other features keep their places
-        parts.append(torch.tanh(err_m / config.slot_error_scale))
+        parts += [
+            torch.tanh(forward / config.slot_error_scale).unsqueeze(-1),
+            torch.tanh(left / config.slot_error_scale).unsqueeze(-1),
+        ]
     return torch.cat(parts, dim=-1)

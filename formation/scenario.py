@@ -70,19 +70,25 @@ def sample_layouts(
     half = config.map_half_size
     target = torch.tensor(config.target, device=device)
     start = leader_start.to(device)
+    # All candidates at once (the same random stream as one draw per slot); the start and
+    # target clearances do not depend on the other discs, so they are checked for all slots.
+    u = torch.rand(m_max, num, t, 3, generator=generator, device=device)
+    centres = (u[..., :2] * 2 - 1) * half  # (m, num, t, 2)
+    radii = config.min_obstacle_radius + u[..., 2] * (
+        config.max_obstacle_radius - config.min_obstacle_radius
+    )
+    clear = torch.linalg.vector_norm(centres - start, dim=-1) > config.start_clearance + radii
+    clear &= torch.linalg.vector_norm(centres - target, dim=-1) > config.target_clearance + radii
+    pick = torch.arange(num, device=device)
     for k in range(m_max):
-        u = torch.rand(num, t, 3, generator=generator, device=device)
-        centre = (u[..., :2] * 2 - 1) * half
-        radius = config.min_obstacle_radius + u[..., 2] * (
-            config.max_obstacle_radius - config.min_obstacle_radius
-        )
-        ok = torch.linalg.vector_norm(centre - start, dim=-1) > config.start_clearance + radius
-        ok &= torch.linalg.vector_norm(centre - target, dim=-1) > config.target_clearance + radius
-        placed = layouts[:, :k]  # (num, k, 3)
-        gap = torch.linalg.vector_norm(centre.unsqueeze(2) - placed[:, None, :, :2], dim=-1)
-        ok &= (gap > radius.unsqueeze(2) + placed[:, None, :, 2] + config.obstacle_gap).all(-1)
+        centre, radius, ok = centres[k], radii[k], clear[k]
+        if k:
+            placed = layouts[:, :k]  # (num, k, 3)
+            gap = torch.linalg.vector_norm(centre.unsqueeze(2) - placed[:, None, :, :2], dim=-1)
+            ok = ok & (gap > radius.unsqueeze(2) + placed[:, None, :, 2] + config.obstacle_gap).all(
+                -1
+            )
         first = torch.argmax(ok.to(torch.int8), dim=1)  # first valid candidate (0 if none)
-        pick = torch.arange(num, device=device)
         accept = ok[pick, first] & (k < count)
         disc = torch.cat((centre[pick, first], radius[pick, first].unsqueeze(-1)), dim=-1)
         layouts[:, k] = torch.where(accept.unsqueeze(-1), disc, layouts[:, k])

@@ -83,10 +83,12 @@ def _obstacle_block(env) -> tuple[list[float], list[float]]:
     rng = env.config.sensing_range
     big = _max_obstacle_radius(env) / rng
     centre = 1.0 + big  # centre distance < range + radius
-    low = [-centre, -centre, -big, 0.0]  # inside a disc, the surface distance is >= -radius
-    high = [centre, centre, 1.0, big]  # the empty entry is (0, 0, 1, 0)
     k = env.config.num_sensed_obstacles
-    return low * k, high * k
+    # feature by feature (forward, left, surface, radius), K each; inside a disc the surface
+    # distance is >= -radius; the empty entry is (0, 0, 1, 0)
+    low = [-centre] * k + [-centre] * k + [-big] * k + [0.0] * k
+    high = [centre] * k + [centre] * k + [1.0] * k + [big] * k
+    return low, high
 
 
 def _widen(low: list[float], high: list[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -131,8 +133,8 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         k = cfg.num_sensed_neighbours
         low = [-err, -err, -1.0, -1.0, -dv, cfg.follower_min_speed / vmax, -1.0, *obs_lo]
         high = [err, err, 1.0, 1.0, dv, 1.0, 1.0, *obs_hi]
-        low += [-1.0, -1.0, 0.0] * k
-        high += [1.0, 1.0, 1.0] * k
+        low += [-1.0] * (2 * k) + [0.0] * k  # forward, left, distance; K each
+        high += [1.0] * (3 * k)
         if cfg.slot_error_scale > 0:  # tanh of the slot error in the body frame
             low += [-1.0, -1.0]
             high += [1.0, 1.0]
