@@ -83,11 +83,29 @@ class EnvConfig:
     leader_sees_half_width: bool = False
     """Append the formation's half-width / sensing_range to the leader's observation [ours]."""
 
+    # Training formations [ours]: all off by default, and always off in evaluation
+    # (:meth:`EnvConfig.evaluation`)
+    formation_scale_min: float = 1.0
+    """Every episode scales all slot distances of an env by a factor drawn uniformly from
+    [formation_scale_min, formation_scale_max] [ours; 1, 1: the formation as given]."""
+    formation_scale_max: float = 1.0
+    bearing_jitter: float = 0.0
+    """Every episode adds an offset drawn uniformly from [-this, this] rad to each follower's
+    slot bearing (kept only where no two slots come closer than the formation's
+    min_separation) [ours]."""
+
     # Rewards (§7)
     goal_reward: float = 100.0
     collision_penalty: float = 100.0
     leader_steering_weight: float = 0.0
     """Weight of the leader's -(omega / omega_max)^2 term [ours; 0: SPEC.md §7 as written]."""
+    leader_clearance_weight: float = 0.0
+    """Weight of the leader's clearance term, -w * clamp(1 - s / c, 0, 1), where s is the
+    leader's distance to the nearest obstacle surface and c the formation's half-width +
+    vehicle_radius + leader_clearance_margin: room for the outer followers [ours; 0: SPEC.md
+    §7 as written]."""
+    leader_clearance_margin: float = 6.0
+    """m [ours]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1
@@ -122,6 +140,13 @@ class EnvConfig:
             (self.num_sensed_neighbours >= 1, "num_sensed_neighbours must be >= 1"),
             (self.follower_min_speed <= self.follower_max_speed, "need min speed <= max speed"),
             (self.vehicle_radius > 0, "vehicle_radius must be > 0"),
+            (
+                0 < self.formation_scale_min <= self.formation_scale_max,
+                "need 0 < formation_scale_min <= formation_scale_max",
+            ),
+            (0 <= self.bearing_jitter < math.pi / 2, "need 0 <= bearing_jitter < pi/2"),
+            (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
+            (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:
@@ -151,6 +176,20 @@ class EnvConfig:
             if f.type == "float" and isinstance(value, int) and not isinstance(value, bool):
                 changes[f.name] = float(value)
         return dataclasses.replace(self, **changes)
+
+    @property
+    def randomizes_formation(self) -> bool:
+        """Whether episodes draw a scaled / jittered version of the formation."""
+        return (
+            self.formation_scale_min != 1.0
+            or self.formation_scale_max != 1.0
+            or self.bearing_jitter != 0.0
+        )
+
+    def evaluation(self) -> EnvConfig:
+        """This config with the training-only formation randomisation off: evaluations and
+        validations always use the formation exactly as given."""
+        return self.replace(formation_scale_min=1.0, formation_scale_max=1.0, bearing_jitter=0.0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -133,15 +133,19 @@ class FormationEnv(EnvBase):
         nominal = self.formation.nominal_offsets()
         turn = cfg.initial_heading - math.pi / 2  # offsets are for a leader heading north
         c, s = math.cos(turn), math.sin(turn)
-        nominal = nominal @ torch.tensor([[c, -s], [s, c]]).T
+        rotation = torch.tensor([[c, -s], [s, c]])
+        nominal = nominal @ rotation.T
         starts = torch.tensor(cfg.leader_start) + nominal * cfg.start_scale
         # Move the leader's start inward (large formations only) until every vehicle starts
         # start_margin inside the map and the formation, once spread into its slots, fits too.
+        # With randomised training formations, the box holds every formation that can be drawn.
         leader = torch.tensor(cfg.leader_start)
+        spread, reach = self._formation_envelope(nominal)
         shift = torch.zeros(2)
-        for points, margin in ((starts, cfg.start_margin), (leader + nominal, 0.0)):
+        for points, margin in ((spread * cfg.start_scale, cfg.start_margin), (spread, 0.0)):
             bound = cfg.map_half_size - margin - cfg.vehicle_radius
-            lo, hi = points.min(0).values + shift, points.max(0).values + shift
+            lo = (points - reach).min(0).values + leader + shift
+            hi = (points + reach).max(0).values + leader + shift
             if bool(((hi - lo) > 2 * bound).any()):
                 raise FormationError(
                     f"the formation spans {float((hi - lo).max()):.1f} m, more than the "
@@ -156,6 +160,14 @@ class FormationEnv(EnvBase):
         self.slot_distance = self.formation.distances.to(dev)
         self.slot_bearing = self.formation.bearings.to(dev)
         self.half_width = torch.tensor(self.formation.half_width(), device=dev)
+        # Per-env geometry of the current episodes (the formation as given unless the config
+        # randomises training formations): slot distances and bearings (B, N), half-width (B,),
+        # starts (B, n, 2).
+        b = self.num_envs
+        self._slot_distance = self.slot_distance.expand(b, -1)
+        self._slot_bearing = self.slot_bearing.expand(b, -1)
+        self._half_width = self.half_width.expand(b)
+        self._starts = self.starts.expand(b, -1, -1)
         n = self.num_vehicles
         # vehicle pairs (i < j) for the collision test, and which vehicles each pair involves
         self._pair_i, self._pair_j = torch.triu_indices(n, n, 1, device=dev)
@@ -172,9 +184,80 @@ class FormationEnv(EnvBase):
         self.initial_speed = torch.full((n,), cfg.follower_initial_speed, device=dev)
         self.initial_speed[0] = cfg.leader_speed
 
+    def _formation_envelope(self, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the vehicles of any formation this env can draw may sit, relative to the leader.
+
+        Returns:
+            ``(points, reach)``: ``(2 n, 2)`` the nominal offsets at the smallest and largest
+            scale, and ``(2 n, 1)`` a radius around each that bounds the bearing jitter's
+            displacement (the sum of ``d * scale_max * jitter`` along the path to the leader), m.
+        """
+        cfg = self.config
+        lo, hi = cfg.formation_scale_min, cfg.formation_scale_max
+        arc = torch.zeros(self.num_vehicles)
+        for j in self.formation._topological_order():  # once, at construction
+            parent = int(self.formation.parent_index[j])
+            arc[j + 1] = arc[parent] + self.formation.distances[j] * hi * cfg.bearing_jitter
+        points = torch.cat((nominal * lo, nominal * hi))
+        return points, torch.cat((arc, arc)).unsqueeze(-1)
+
+    def _draw_formations(self, mask: torch.Tensor) -> None:
+        """New slot distances, bearings, half-widths and starts for the envs in ``mask``."""
+        cfg, k, dev = self.config, int(mask.sum()), self.device
+        if k == 0:
+            return
+        scale = cfg.formation_scale_min + (cfg.formation_scale_max - cfg.formation_scale_min) * (
+            torch.rand(k, 1, generator=self._gen, device=dev)
+        )
+        jitter = (torch.rand(k, self.num_followers, generator=self._gen, device=dev) * 2 - 1) * (
+            cfg.bearing_jitter
+        )
+        distance = self.slot_distance * scale  # (k, N)
+        offsets = self._offsets(distance, self.slot_bearing + jitter)
+        gap = torch.cdist(offsets, offsets) + torch.eye(self.num_vehicles, device=dev) * 1e9
+        crowded = gap.amin((-1, -2)) < self.formation.min_separation
+        if bool(crowded.any()):  # those envs keep the bearings as given (scaling keeps gaps)
+            jitter = torch.where(crowded.unsqueeze(-1), 0.0, jitter)
+            offsets = self._offsets(distance, self.slot_bearing + jitter)
+        m = mask.view(-1, 1)
+        fill = torch.zeros(self.num_envs, self.num_followers, device=dev)
+        fill[mask] = distance
+        self._slot_distance = torch.where(m, fill, self._slot_distance)
+        fill[mask] = self.slot_bearing + jitter
+        self._slot_bearing = torch.where(m, fill, self._slot_bearing)
+        half = torch.zeros(self.num_envs, device=dev)
+        turn = cfg.initial_heading - math.pi / 2
+        lateral = offsets[..., 0] * math.cos(turn) + offsets[..., 1] * math.sin(turn)
+        half[mask] = lateral.abs().amax(-1)
+        self._half_width = torch.where(mask, half, self._half_width)
+        starts = self._starts.clone()
+        starts[mask] = self.starts[0] + offsets * cfg.start_scale
+        self._starts = starts
+
+    def _offsets(self, distance: torch.Tensor, bearing: torch.Tensor) -> torch.Tensor:
+        """Nominal offsets from the leader, world frame at the initial heading, ``(k, n, 2)``.
+
+        Args:
+            distance, bearing: ``(k, N)`` slot distances (m) and bearings (rad).
+        """
+        angle = self.config.initial_heading + bearing
+        step = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1) * distance.unsqueeze(-1)
+        offsets = torch.zeros(distance.shape[0], self.num_vehicles, 2, device=distance.device)
+        for _ in range(self.formation.depth):  # level by level, all vehicles at once
+            offsets = torch.cat(
+                (offsets[:, :1], offsets.index_select(1, self.parent_index) + step), dim=1
+            )
+        return offsets
+
     def _setup_obstacles(self, obstacles, bank_offset: int) -> None:
         cfg, b = self.config, self.num_envs
         self._random_layouts = obstacles is None
+        if cfg.randomizes_formation and not self._random_layouts:
+            raise ValueError(
+                "randomised training formations (formation_scale_min/max, bearing_jitter) need "
+                "random obstacle layouts (obstacles=None): a fixed layout is cleared around the "
+                "formation as given; use config.evaluation() for fixed layouts"
+            )
         if obstacles is None:
             layouts = explicit_layout([], cfg).expand(b, max(cfg.max_obstacles, 1), 3)
         elif isinstance(obstacles, str):
@@ -297,7 +380,9 @@ class FormationEnv(EnvBase):
     def _reset_envs(self, mask: torch.Tensor) -> None:
         cfg = self.config
         m = mask.view(-1, 1)
-        self.position = torch.where(m.unsqueeze(-1), self.starts, self.position)
+        if cfg.randomizes_formation:
+            self._draw_formations(mask)
+        self.position = torch.where(m.unsqueeze(-1), self._starts, self.position)
         self.heading = torch.where(
             m, torch.full_like(self.heading, cfg.initial_heading), self.heading
         )
@@ -308,7 +393,8 @@ class FormationEnv(EnvBase):
             k = int(mask.sum())
             if k:
                 new = sample_layouts(k, cfg, self._gen, self.starts[0], self.device)
-                new = clear_starts(new, self.starts, self._start_clearance())
+                starts = self._starts[mask] if cfg.randomizes_formation else self.starts
+                new = clear_starts(new, starts, self._start_clearance())
                 self.obstacles[mask] = new
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -350,7 +436,7 @@ class FormationEnv(EnvBase):
         root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
 
         slots = self.formation_slots()
-        terms = self._reward_terms(slots, before, after, reached, collided)
+        terms = self._reward_terms(slots, before, after, reached, collided, nearest_surface[:, 0])
         return self._observe(vehicle_event, root_event, terms, slots, obstacle_block, pairwise)
 
     # ------------------------------------------------------------------ pieces of a step
@@ -408,33 +494,45 @@ class FormationEnv(EnvBase):
         return code
 
     def _reward_terms(
-        self, slots, before, after, reached, collided
+        self, slots, before, after, reached, collided, nearest_surface
     ) -> dict[str, dict[str, torch.Tensor]]:
+        """Reward terms of both groups; ``nearest_surface``: ``(B,)`` the leader's distance to
+        the nearest obstacle surface, m."""
         cfg = self.config
         error = planar_norm(slots - self.position[:, 1:])
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
-        lead = leader_terms(before, after, reached, collided[:, 0], turn, cfg)
-        follow = follower_terms(error, self.slot_distance, heading_error, collided[:, 1:], cfg)
+        clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
+        lead = leader_terms(
+            before, after, reached, collided[:, 0], turn, nearest_surface / clearance, cfg
+        )
+        follow = follower_terms(error, self._slot_distance, heading_error, collided[:, 1:], cfg)
         return {
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},
             "followers": {k: v.unsqueeze(-1) for k, v in follow.items()},
         }
 
     def formation_slots(
-        self, position: torch.Tensor | None = None, heading: torch.Tensor | None = None
+        self,
+        position: torch.Tensor | None = None,
+        heading: torch.Tensor | None = None,
+        envs: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Followers' desired positions, ``(B, N, 2)`` world frame, m.
 
         Args:
             position: ``(B, n, 2)`` m, heading: ``(B, n)`` rad; default: the current state.
+            envs: the indices of the envs ``position`` and ``heading`` belong to (default: all).
         """
         position = self.position if position is None else position
         heading = self.heading if heading is None else heading
+        bearing, distance = self._slot_bearing, self._slot_distance
+        if envs is not None:
+            bearing, distance = bearing[envs], distance[envs]
         idx = self.parent_index
-        angle = heading.index_select(1, idx) + self.slot_bearing
+        angle = heading.index_select(1, idx) + bearing
         offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
-        return position.index_select(1, idx) + self.slot_distance.unsqueeze(-1) * offset
+        return position.index_select(1, idx) + distance.unsqueeze(-1) * offset
 
     def _observe(
         self,
@@ -455,8 +553,11 @@ class FormationEnv(EnvBase):
             obstacles, step_count = obstacles[envs], step_count[envs]
         b = pos.shape[0]
         idx = self.parent_index
+        distance, half_width = self._slot_distance, self._half_width
+        if envs is not None:
+            distance, half_width = distance[envs], half_width[envs]
         if slots is None:
-            slots = self.formation_slots(pos, heading)
+            slots = self.formation_slots(pos, heading, envs)
         slot_vec = slots - pos[:, 1:]
         if obstacle_block is None:
             obstacle_block = sense_obstacles(pos, heading, obstacles, cfg)[0]
@@ -466,7 +567,7 @@ class FormationEnv(EnvBase):
             self.target,
             self.initial_distance.expand(b, 1),
             obstacle_block[:, :1],
-            self.half_width.expand(b, 1),
+            half_width.view(b, 1),
             cfg,
         )
         follower_obs = follower_observation(
@@ -476,7 +577,7 @@ class FormationEnv(EnvBase):
             heading.index_select(1, idx),
             speed.index_select(1, idx),
             turn_rate.index_select(1, idx) / self.max_turn_rate[idx],
-            self.slot_distance,
+            distance,
             obstacle_block[:, 1:],
             neighbour_features(pos, heading, cfg, pairwise),
             cfg,

@@ -243,7 +243,8 @@ def evaluate(
         formation: a :class:`~formation.tree.Formation`, a preset name or a formation file.
         config: the env's :class:`~formation.config.EnvConfig` (or a mapping of its fields);
             default: a checkpoint's stored ``"env_config"`` when ``policy`` is a checkpoint path
-            that has one, else SPEC.md's values.
+            that has one, else SPEC.md's values. Its training-only formation randomisation is
+            turned off (:meth:`~formation.config.EnvConfig.evaluation`).
         num_layouts: number of bank layouts (one env each), default the whole bank
             (``config.eval_bank_size``); more than the bank wraps around.
         bank_offset: first bank layout.
@@ -268,6 +269,7 @@ def evaluate(
         config = EnvConfig()
     elif isinstance(config, Mapping):
         config = EnvConfig.from_dict(config)
+    config = config.evaluation()  # the formation exactly as given, never a randomised one
     tree = as_formation(formation)
     b = int(num_layouts) if num_layouts is not None else config.eval_bank_size
     if b < 1:

@@ -101,8 +101,14 @@ def record_episode(
     from formation.env import FormationEnv
     from formation.evaluate import resolve_policy
 
+    from formation.config import EnvConfig
+
     kwargs = dict(env_kwargs or {})
     kwargs["num_envs"] = 1
+    config = kwargs.get("config")
+    if config is not None:  # an episode of the formation as given, never a randomised one
+        config = config if isinstance(config, EnvConfig) else EnvConfig.from_dict(config)
+        kwargs["config"] = config.evaluation()
     if "obstacles" not in kwargs:
         kwargs["obstacles"] = "bank"
         kwargs["bank_offset"] = int(layout)

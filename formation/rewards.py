@@ -12,7 +12,7 @@ from formation.config import EnvConfig
 
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
-LEADER_TERMS = ("progress", "goal", "collision", "steering")
+LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance")
 FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
 
 
@@ -22,6 +22,7 @@ def leader_terms(
     reached: torch.Tensor,
     collided: torch.Tensor,
     turn_fraction: torch.Tensor,
+    clearance_fraction: torch.Tensor,
     config: EnvConfig,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
@@ -31,12 +32,15 @@ def leader_terms(
         reached: bool, the leader reached the target at t+1.
         collided: bool, the leader's own collision (obstacle, route, vehicle, out of map).
         turn_fraction: the leader's turn rate / its limit, in [-1, 1].
+        clearance_fraction: the leader's distance to the nearest obstacle surface / the
+            clearance its formation needs (half-width + vehicle radius + margin).
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
         ``collision`` = -collision_penalty on a collision; ``steering`` =
         -leader_steering_weight * turn_fraction^2, gentle turns that followers can track (0 by
-        default: not in SPEC.md §7).
+        default: not in SPEC.md §7); ``clearance`` = -leader_clearance_weight * clamp(1 -
+        clearance_fraction, 0, 1), room for the outer followers (0 by default).
     """
     step = config.leader_speed * config.dt
     return {
@@ -44,6 +48,7 @@ def leader_terms(
         "goal": reached.to(distance_after.dtype) * config.goal_reward,
         "collision": collided.to(distance_after.dtype) * -config.collision_penalty,
         "steering": -config.leader_steering_weight * turn_fraction.square(),
+        "clearance": -config.leader_clearance_weight * (1.0 - clearance_fraction).clamp(0.0, 1.0),
     }
 
 

@@ -1,0 +1,87 @@
+"""Randomised training formations and the leader's clearance term (EnvConfig options)."""
+
+import math
+
+import pytest
+import torch
+
+from formation import FormationEnv
+from formation.config import EnvConfig
+
+RANDOM = dict(formation_scale_min=0.6, formation_scale_max=1.5, bearing_jitter=0.3)
+
+
+def test_each_episode_draws_a_scaled_and_jittered_formation():
+    env = FormationEnv("paper-9", num_envs=64, seed=0, **RANDOM)
+    td = env.reset()
+    scale = env._slot_distance / env.slot_distance  # (B, N)
+    assert torch.allclose(scale, scale[:, :1].expand_as(scale))  # one scale per env
+    assert float(scale.min()) >= 0.6 and float(scale.max()) <= 1.5
+    assert float(scale.std()) > 0.1
+    jitter = env._slot_bearing - env.slot_bearing
+    assert float(jitter.abs().max()) <= 0.3 + 1e-6 and float(jitter.abs().max()) > 0.2
+    # the vehicles start in the drawn formation, shrunk as usual: every slot error is d (1 - 1/sqrt 2)
+    expected = env._slot_distance * (1 - 1 / math.sqrt(2))
+    torch.testing.assert_close(td["followers", "slot_error"][..., 0], expected, atol=1e-4, rtol=0)
+    # no two drawn slots closer than the formation's min_separation, everyone inside the map
+    offsets = env._offsets(env._slot_distance, env._slot_bearing)
+    gap = torch.cdist(offsets, offsets) + torch.eye(env.num_vehicles) * 1e9
+    assert float(gap.min()) >= env.formation.min_separation
+    assert float(env.position.abs().max()) < env.config.map_half_size - env.config.start_margin
+    # the leader sees the half-width of its own episode's formation
+    lateral = offsets[..., 0].abs().amax(-1)
+    torch.testing.assert_close(env._half_width, lateral)
+
+
+def test_partial_reset_redraws_only_the_reset_envs_and_seed_repeats():
+    env = FormationEnv("paper-5", num_envs=8, seed=3, **RANDOM)
+    td = env.reset()
+    before = env._slot_distance.clone()
+    mask = torch.zeros(8, 1, dtype=torch.bool)
+    mask[2] = True
+    td["_reset"] = mask
+    env.reset(td)
+    changed = (env._slot_distance != before).any(-1)
+    assert changed.tolist() == [i == 2 for i in range(8)]
+    again = FormationEnv("paper-5", num_envs=8, seed=3, **RANDOM)
+    again.reset()
+    torch.testing.assert_close(again._slot_distance, before, rtol=0, atol=0)
+
+
+def test_default_config_keeps_the_formation_and_evaluation_turns_randomisation_off():
+    env = FormationEnv("paper-9", num_envs=4, seed=0)
+    env.reset()
+    assert torch.equal(env._slot_distance, env.slot_distance.expand(4, -1))
+    cfg = EnvConfig(**RANDOM)
+    assert cfg.randomizes_formation and not cfg.evaluation().randomizes_formation
+    assert cfg.evaluation().replace(**RANDOM) == cfg
+
+
+def test_randomised_formations_need_random_layouts():
+    with pytest.raises(ValueError, match="random obstacle layouts"):
+        FormationEnv("paper-3", num_envs=2, obstacles="bank", **RANDOM)
+    with pytest.raises(ValueError, match="formation_scale_min"):
+        EnvConfig(formation_scale_min=2.0, formation_scale_max=1.0)
+    with pytest.raises(ValueError, match="bearing_jitter"):
+        EnvConfig(bearing_jitter=-0.1)
+
+
+def test_leader_clearance_term():
+    # heading north from (0, -200); a disc 20 m to the leader's right: surface 15 m away
+    cfg = dict(leader_clearance_weight=0.5, leader_start=(0.0, -200.0))
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[(20.0, -195.0, 5.0)], seed=0, **cfg)
+    td = env.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    out = env.step(td)["next"]
+    clearance = env.formation.half_width() + 1.0 + 6.0
+    surface = math.hypot(20.0, 5.0 - 5.0) - 5.0  # the leader moved 5 m north
+    expected = -0.5 * (1 - surface / clearance)
+    assert float(out["leader", "reward_terms", "clearance"]) == pytest.approx(expected, abs=1e-4)
+    free = FormationEnv(
+        "paper-3", num_envs=1, obstacles=[(20.0, -195.0, 5.0)], seed=0, leader_start=(0.0, -200.0)
+    )
+    td = free.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    assert float(free.step(td)["next", "leader", "reward_terms", "clearance"]) == 0.0
