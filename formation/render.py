@@ -98,10 +98,9 @@ def record_episode(
         - the tree: ``parent_index`` ``[N]`` (index into the ``n`` vehicles), ``levels`` ``[n]``
           (0 for the leader), ``names`` (list of ``n`` str), ``layout``.
     """
+    from formation.config import EnvConfig
     from formation.env import FormationEnv
     from formation.evaluate import resolve_policy
-
-    from formation.config import EnvConfig
 
     kwargs = dict(env_kwargs or {})
     kwargs["num_envs"] = 1

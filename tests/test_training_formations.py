@@ -20,7 +20,7 @@ def test_each_episode_draws_a_scaled_and_jittered_formation():
     assert float(scale.std()) > 0.1
     jitter = env._slot_bearing - env.slot_bearing
     assert float(jitter.abs().max()) <= 0.3 + 1e-6 and float(jitter.abs().max()) > 0.2
-    # the vehicles start in the drawn formation, shrunk as usual: every slot error is d (1 - 1/sqrt 2)
+    # the vehicles start in the drawn formation, shrunk: every slot error is d (1 - 1/sqrt 2)
     expected = env._slot_distance * (1 - 1 / math.sqrt(2))
     torch.testing.assert_close(td["followers", "slot_error"][..., 0], expected, atol=1e-4, rtol=0)
     # no two drawn slots closer than the formation's min_separation, everyone inside the map
