@@ -18,6 +18,7 @@ from torch import nn
 from torchrl.modules import MultiAgentMLP, TanhModule, ValueOperator
 
 __all__ = [
+    "CHECKPOINT_FORMAT",
     "NetworkConfig",
     "make_actor",
     "make_critic",
@@ -101,12 +102,18 @@ def make_policy(env, net: NetworkConfig | None = None) -> TensorDictSequential:
     return TensorDictSequential(*(make_actor(env, g, net) for g in GROUPS))
 
 
+CHECKPOINT_FORMAT = "formation-ddpg/2"
+"""Written into every recipe checkpoint. Version 2: the observation blocks are stored feature by
+feature (:mod:`formation.observations`); version 1 (formation 0.1) interleaved them, so its
+actors would read scrambled observations."""
+
+
 def load_checkpoint(path: str | Path) -> dict:
     """Loads a recipe checkpoint with ``weights_only=True`` (no pickled code is run).
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        ValueError: the file is not a formation checkpoint.
+        ValueError: the file is not a formation checkpoint, or one of another format version.
     """
     path = Path(path)
     if not path.is_file():
@@ -114,6 +121,12 @@ def load_checkpoint(path: str | Path) -> dict:
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, Mapping) or "actors" not in ckpt or "network" not in ckpt:
         raise ValueError(f"{path} is not a formation checkpoint (no 'actors'/'network' entries)")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{path} has checkpoint format {ckpt.get('format')!r}, this version reads "
+            f"{CHECKPOINT_FORMAT!r} (formation 0.1 checkpoints order the observations "
+            "differently: retrain)"
+        )
     return dict(ckpt)
 
 

@@ -31,7 +31,14 @@ from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
 from formation.checkpoint import save_atomic
-from formation.models import GROUPS, NetworkConfig, load_checkpoint, make_actor, make_critic
+from formation.models import (
+    CHECKPOINT_FORMAT,
+    GROUPS,
+    NetworkConfig,
+    load_checkpoint,
+    make_actor,
+    make_critic,
+)
 from formation.recipe_config import register_schema
 from formation.tree import as_formation
 
@@ -223,7 +230,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
     def checkpoint(path: Path) -> Path:
         return save_atomic(
             {
-                "format": "formation-ddpg/1",
+                "format": CHECKPOINT_FORMAT,
                 "config": OmegaConf.to_container(cfg, resolve=True),
                 "formation": base_env.formation.to_dict(),
                 "env_config": base_env.config.to_dict(),

@@ -190,14 +190,21 @@ def test_resolve_policy(tmp_path):
         resolve_policy("clasical", env)
 
 
-def _save_checkpoint(path: Path) -> Path:
-    from formation.models import GROUPS, NetworkConfig, make_policy
+def _save_checkpoint(path: Path, fmt: str | None = None) -> Path:
+    from formation.models import CHECKPOINT_FORMAT, GROUPS, NetworkConfig, make_policy
 
     net = NetworkConfig(num_cells=16, depth=1)
     policy = make_policy(FormationEnv("paper-3", num_envs=1), net)
     actors = {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)}
-    torch.save({"actors": actors, "network": asdict(net)}, path)
+    ckpt = {"format": fmt or CHECKPOINT_FORMAT, "actors": actors, "network": asdict(net)}
+    torch.save(ckpt, path)
     return path
+
+
+def test_checkpoint_of_another_format_is_refused(tmp_path):
+    old = _save_checkpoint(tmp_path / "old.pt", fmt="formation-ddpg/1")
+    with pytest.raises(ValueError, match="checkpoint format 'formation-ddpg/1'.*retrain"):
+        evaluate(str(old), "paper-3", num_layouts=1)
 
 
 def test_checkpoint_policy_runs_on_a_larger_formation(tmp_path):
