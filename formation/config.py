@@ -82,6 +82,9 @@ class EnvConfig:
     view of small errors that the error / d features barely resolve [ours]."""
     leader_sees_half_width: bool = False
     """Append the formation's half-width / sensing_range to the leader's observation [ours]."""
+    leader_sees_radius: bool = False
+    """Append the formation's radius (the farthest nominal slot from the leader) /
+    sensing_range to the leader's observation, after the half-width [ours]."""
 
     # Training formations [ours]: all off by default, and always off in evaluation
     # (:meth:`EnvConfig.evaluation`)
@@ -106,6 +109,10 @@ class EnvConfig:
     §7 as written]."""
     leader_clearance_margin: float = 6.0
     """m [ours]."""
+    leader_turn_weight: float = 0.0
+    """Weight of the leader's formation-aware turn term, ``-w * max(abs(omega) * R / (v_max -
+    v) - 1, 0)^2``: turning at omega moves a slot R m away at about ``v + omega * R``, which
+    followers can match only up to follower_max_speed [ours; 0: SPEC.md §7 as written]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1
@@ -147,6 +154,7 @@ class EnvConfig:
             (0 <= self.bearing_jitter < math.pi / 2, "need 0 <= bearing_jitter < pi/2"),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
+            (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:

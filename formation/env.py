@@ -167,6 +167,8 @@ class FormationEnv(EnvBase):
         self._slot_distance = self.slot_distance.expand(b, -1)
         self._slot_bearing = self.slot_bearing.expand(b, -1)
         self._half_width = self.half_width.expand(b)
+        self.radius = self.formation.nominal_offsets().norm(dim=-1).max().to(dev)
+        self._radius = self.radius.expand(b)
         self._starts = self.starts.expand(b, -1, -1)
         n = self.num_vehicles
         # vehicle pairs (i < j) for the collision test, and which vehicles each pair involves
@@ -230,6 +232,9 @@ class FormationEnv(EnvBase):
         lateral = offsets[..., 0] * math.cos(turn) + offsets[..., 1] * math.sin(turn)
         half[mask] = lateral.abs().amax(-1)
         self._half_width = torch.where(mask, half, self._half_width)
+        radius = torch.zeros(self.num_envs, device=dev)
+        radius[mask] = torch.linalg.vector_norm(offsets, dim=-1).amax(-1)
+        self._radius = torch.where(mask, radius, self._radius)
         starts = self._starts.clone()
         starts[mask] = self.starts[0] + offsets * cfg.start_scale
         self._starts = starts
@@ -503,8 +508,17 @@ class FormationEnv(EnvBase):
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
+        spare = max(cfg.follower_max_speed - cfg.leader_speed, 1e-6)
+        turn_speed = self.turn_rate[:, 0].abs() * self._radius / spare
         lead = leader_terms(
-            before, after, reached, collided[:, 0], turn, nearest_surface / clearance, cfg
+            before,
+            after,
+            reached,
+            collided[:, 0],
+            turn,
+            nearest_surface / clearance,
+            turn_speed,
+            cfg,
         )
         follow = follower_terms(error, self._slot_distance, heading_error, collided[:, 1:], cfg)
         return {
@@ -553,9 +567,9 @@ class FormationEnv(EnvBase):
             obstacles, step_count = obstacles[envs], step_count[envs]
         b = pos.shape[0]
         idx = self.parent_index
-        distance, half_width = self._slot_distance, self._half_width
+        distance, half_width, radius = self._slot_distance, self._half_width, self._radius
         if envs is not None:
-            distance, half_width = distance[envs], half_width[envs]
+            distance, half_width, radius = distance[envs], half_width[envs], radius[envs]
         if slots is None:
             slots = self.formation_slots(pos, heading, envs)
         slot_vec = slots - pos[:, 1:]
@@ -569,6 +583,7 @@ class FormationEnv(EnvBase):
             obstacle_block[:, :1],
             half_width.view(b, 1),
             cfg,
+            radius.view(b, 1),
         )
         follower_obs = follower_observation(
             slot_vec,

@@ -36,7 +36,12 @@ NEIGHBOUR_FEATURES = 3
 
 
 def leader_observation_size(config: EnvConfig) -> int:
-    return 3 + OBSTACLE_FEATURES * config.num_sensed_obstacles + int(config.leader_sees_half_width)
+    return (
+        3
+        + OBSTACLE_FEATURES * config.num_sensed_obstacles
+        + int(config.leader_sees_half_width)
+        + int(config.leader_sees_radius)
+    )
 
 
 def follower_observation_size(config: EnvConfig) -> int:
@@ -198,14 +203,16 @@ def leader_observation(
     obstacle_block: torch.Tensor,
     half_width: torch.Tensor | None,
     config: EnvConfig,
+    radius: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Leader: distance to target / initial distance, sin and cos of the target's bearing in the
-    body frame, the obstacle block (and optionally the formation's half-width / range).
+    body frame, the obstacle block (and optionally the formation's half-width and radius /
+    range).
 
     Args:
         position: ``(B, 1, 2)``; heading: ``(B, 1)``; target: ``(2,)``;
         initial_distance: ``(B, 1)`` m; obstacle_block: ``(B, 1, K*4)``;
-        half_width: ``(B, 1)`` m or None.
+        half_width, radius: ``(B, 1)`` m or None.
 
     Returns:
         ``(B, 1, leader_observation_size(config))``.
@@ -222,6 +229,8 @@ def leader_observation(
     ]
     if config.leader_sees_half_width:
         parts.append((half_width / config.sensing_range).unsqueeze(-1))
+    if config.leader_sees_radius:
+        parts.append((radius / config.sensing_range).unsqueeze(-1))
     return torch.cat(parts, dim=-1)
 
 

@@ -12,7 +12,7 @@ from formation.config import EnvConfig
 
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
-LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance")
+LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn")
 FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
 
 
@@ -23,6 +23,7 @@ def leader_terms(
     collided: torch.Tensor,
     turn_fraction: torch.Tensor,
     clearance_fraction: torch.Tensor,
+    turn_speed_fraction: torch.Tensor,
     config: EnvConfig,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
@@ -34,13 +35,17 @@ def leader_terms(
         turn_fraction: the leader's turn rate / its limit, in [-1, 1].
         clearance_fraction: the leader's distance to the nearest obstacle surface / the
             clearance its formation needs (half-width + vehicle radius + margin).
+        turn_speed_fraction: ``|omega| * R / (follower_max_speed - leader_speed)``, the speed the
+            leader's turn asks of the farthest slot (R m away) over the followers' spare speed.
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
         ``collision`` = -collision_penalty on a collision; ``steering`` =
         -leader_steering_weight * turn_fraction^2, gentle turns that followers can track (0 by
         default: not in SPEC.md §7); ``clearance`` = -leader_clearance_weight * clamp(1 -
-        clearance_fraction, 0, 1), room for the outer followers (0 by default).
+        clearance_fraction, 0, 1), room for the outer followers (0 by default); ``turn`` =
+        -leader_turn_weight * max(turn_speed_fraction - 1, 0)^2, turns the followers can follow
+        (0 by default).
     """
     step = config.leader_speed * config.dt
     return {
@@ -49,6 +54,7 @@ def leader_terms(
         "collision": collided.to(distance_after.dtype) * -config.collision_penalty,
         "steering": -config.leader_steering_weight * turn_fraction.square(),
         "clearance": -config.leader_clearance_weight * (1.0 - clearance_fraction).clamp(0.0, 1.0),
+        "turn": -config.leader_turn_weight * (turn_speed_fraction - 1.0).clamp_min(0.0).square(),
     }
 
 

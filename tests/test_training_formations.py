@@ -85,3 +85,22 @@ def test_leader_clearance_term():
     td["leader", "action"] = torch.zeros(1, 1, 1)
     td["followers", "action"] = torch.zeros(1, 2, 2)
     assert float(free.step(td)["next", "leader", "reward_terms", "clearance"]) == 0.0
+
+
+def test_leader_turn_term_and_radius_observation():
+    env = FormationEnv(
+        "paper-9", num_envs=1, obstacles=[], seed=0, leader_turn_weight=0.2, leader_sees_radius=True
+    )
+    td = env.reset()
+    radius = math.hypot(42.43, 42.43)  # F3 / F6, the farthest slots
+    assert float(td["leader", "observation"][0, 0, -1]) == pytest.approx(radius / 100, abs=1e-3)
+    td["leader", "action"] = -torch.ones(1, 1, 1)  # full turn
+    td["followers", "action"] = torch.zeros(1, 8, 2)
+    out = env.step(td)["next"]
+    fraction = env.config.leader_max_turn_rate * radius / (20.0 - 10.0)
+    expected = -0.2 * (fraction - 1) ** 2
+    assert float(out["leader", "reward_terms", "turn"]) == pytest.approx(expected, rel=1e-3)
+    td = env.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)  # straight on: no penalty
+    td["followers", "action"] = torch.zeros(1, 8, 2)
+    assert float(env.step(td)["next", "leader", "reward_terms", "turn"]) == 0.0

@@ -122,7 +122,10 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         high = [far, 1.0, 1.0, *obs_hi]
         if cfg.leader_sees_half_width:
             low.append(0.0)
-            high.append(float(env.half_width) / cfg.sensing_range + 1.0)
+            high.append(float(env.half_width) * cfg.formation_scale_max / cfg.sensing_range + 1.0)
+        if cfg.leader_sees_radius:
+            low.append(0.0)
+            high.append(float(env.radius) * cfg.formation_scale_max / cfg.sensing_range + 1.0)
     elif group == "followers":
         d_min = float(env.slot_distance.min())
         err = 2.0 * math.sqrt(2.0) * p / d_min + 1.0  # |p* - p| <= |p_parent - p| + d
