@@ -77,8 +77,9 @@ def resolve_policy(spec, env: FormationEnv):
         spec: ``"classical"`` (a :class:`~formation.controllers.ClassicalController` built on
             ``env``, so that it reads ``env``'s obstacles); a path (``str`` or ``Path``) to a
             recipe checkpoint (``.pt``), loaded with :func:`formation.models.load_policy` for
-            ``env``'s formation size; or a policy module (any callable ``td -> td``), returned
-            as it is.
+            ``env``'s formation size; a checkpoint already loaded (a mapping with ``"actors"``
+            and ``"network"``), likewise; or a policy module (any callable ``td -> td``),
+            returned as it is.
         env: the :class:`~formation.env.FormationEnv` the policy will drive.
 
     Raises:
@@ -99,6 +100,10 @@ def resolve_policy(spec, env: FormationEnv):
 
             return load_policy(path, env)
         raise ValueError(f"unknown policy {text!r}: expected 'classical' or a .pt checkpoint path")
+    if isinstance(spec, Mapping) and "actors" in spec and "network" in spec:
+        from formation.models import load_policy
+
+        return load_policy(spec, env)
     if not callable(spec):
         raise TypeError(
             f"a policy must be 'classical', a checkpoint path or a module, got {spec!r}"

@@ -75,6 +75,7 @@ class EvalSection:
     num_layouts_during_training: int = MISSING
     use_best: bool = MISSING
     selection_error_weight: float = MISSING
+    selection_formations: list[str] = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

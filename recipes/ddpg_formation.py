@@ -70,9 +70,15 @@ def check_config(cfg: DictConfig) -> None:
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
     EnvConfig().replace(**OmegaConf.to_container(cfg.env.overrides))  # names a mistyped key
-    as_formation(cfg.env.formation)
-    for name in cfg.eval.formations:
-        as_formation(name)
+    training = as_formation(cfg.env.formation)
+    evaluated = [as_formation(name) for name in cfg.eval.formations]
+    for name in cfg.eval.selection_formations:
+        chosen = as_formation(name)
+        if chosen in evaluated or chosen == training:
+            raise ValueError(
+                f"eval.selection_formations: {name!r} is the training formation or one of "
+                "eval.formations; model selection must use other formations"
+            )
 
 
 def run_dir(cfg: DictConfig) -> Path:
@@ -120,25 +126,38 @@ def group_batch(batch, group: str):
 
 
 def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
-    """Deterministic policy on the training formation over the validation layouts (never the
-    evaluation bank): the success curve and the choice of ``best.pt`` come from here."""
+    """Deterministic policy over the validation layouts (never the evaluation bank), on the
+    training formation and on ``eval.selection_formations``: the success curve (training
+    formation) and the choice of ``best.pt`` (the score, averaged over all of them) come from
+    here."""
     from formation.evaluate import evaluate
 
-    result = evaluate(
-        policy,
-        cfg.env.formation,
-        config=env_config,
-        num_layouts=cfg.eval.num_layouts_during_training,
-        layouts="validation",
-        device=cfg.device,
-    )
-    settled = result["formation_error"]["overall"]["settled_rel"]
-    settled = 1.0 if settled is None else min(1.0, settled)
-    # success, less a weight times the settled slot error (a share of d)
+    scores, successes = [], {}
+    for i, name in enumerate([cfg.env.formation, *cfg.eval.selection_formations]):
+        if i == 1:  # the same weights, rebuilt for each formation's size
+            policy = {
+                "actors": {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)},
+                "network": OmegaConf.to_container(cfg.network),
+            }
+        result = evaluate(
+            policy,
+            name,
+            config=env_config,
+            num_layouts=cfg.eval.num_layouts_during_training,
+            layouts="validation",
+            device=cfg.device,
+        )
+        settled = result["formation_error"]["overall"]["settled_rel"]
+        settled = 1.0 if settled is None else min(1.0, settled)
+        successes[name] = (result["success_rate"], settled)
+        # success, less a weight times the settled slot error (a share of d)
+        scores.append(result["success_rate"] - cfg.eval.selection_error_weight * settled)
+    success, settled = successes[cfg.env.formation]
     return {
-        "success": result["success_rate"],
+        "success": success,
         "settled_error": settled,
-        "score": result["success_rate"] - cfg.eval.selection_error_weight * settled,
+        "selection_success": {name: s for name, (s, _) in successes.items()},
+        "score": sum(scores) / len(scores),
     }
 
 

@@ -54,6 +54,7 @@ eval:
   num_layouts_during_training: 50   # validation layouts (disjoint from the bank) for those checks
   use_best: true             # report best.pt (best validation score) instead of the last weights
   selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
+  selection_formations: []     # more formations (not evaluated) whose mean score chooses best.pt
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
   compare_classical: true    # add the classical controller's rows to the report

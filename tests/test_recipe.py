@@ -53,6 +53,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "checkpoint.interval_frames=80",
         "eval.render=true",
         "eval.formations=[paper-3,paper-5]",
+        "eval.selection_formations=[recipes/formations/train-7.yaml]",
     )
     for name in (
         "checkpoint.pt",
@@ -70,6 +71,10 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ckpt["counters"]["frames"] == 160
     assert len(ckpt["evals"]) == 2
+    assert set(ckpt["evals"][0]["selection_success"]) == {
+        "paper-3",
+        "recipes/formations/train-7.yaml",
+    }
     results = json.loads((out / "results.json").read_text())
     assert {(r["policy"], r["formation"]) for r in results} == {
         ("ddpg", "paper-3"),
@@ -133,6 +138,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("network.activation=sigmoid", "network.activation must be one of"),
         ("+env.overrides.max_step=10", "unknown EnvConfig key(s) ['max_step']"),
         ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
+        ("eval.selection_formations=[paper-9]", "model selection must use other formations"),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
