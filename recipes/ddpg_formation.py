@@ -132,31 +132,34 @@ def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
     here."""
     from formation.evaluate import evaluate
 
-    scores, successes = [], {}
-    for i, name in enumerate([cfg.env.formation, *cfg.eval.selection_formations]):
-        if i == 1:  # the same weights, rebuilt for each formation's size
-            policy = {
-                "actors": {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)},
-                "network": OmegaConf.to_container(cfg.network),
-            }
-        result = evaluate(
-            policy,
-            name,
-            config=env_config,
-            num_layouts=cfg.eval.num_layouts_during_training,
-            layouts="validation",
-            device=cfg.device,
-        )
-        settled = result["formation_error"]["overall"]["settled_rel"]
-        settled = 1.0 if settled is None else min(1.0, settled)
-        successes[name] = (result["success_rate"], settled)
-        # success, less a weight times the settled slot error (a share of d)
-        scores.append(result["success_rate"] - cfg.eval.selection_error_weight * settled)
-    success, settled = successes[cfg.env.formation]
+    # the same weights, rebuilt for each other formation's size
+    weights = {
+        "actors": {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)},
+        "network": OmegaConf.to_container(cfg.network),
+    }
+    scores, results = [], {}
+    # Rebuilding networks draws initial weights: fork the RNG, so that the training's random
+    # stream is the same with or without selection formations.
+    with torch.random.fork_rng(devices=[]):
+        for i, name in enumerate([cfg.env.formation, *cfg.eval.selection_formations]):
+            result = evaluate(
+                policy if i == 0 else weights,
+                name,
+                config=env_config,
+                num_layouts=cfg.eval.num_layouts_during_training,
+                layouts="validation",
+                device=cfg.device,
+            )
+            settled = result["formation_error"]["overall"]["settled_rel"]
+            settled = 1.0 if settled is None else min(1.0, settled)
+            results[name] = (result["success_rate"], settled)
+            # success, less a weight times the settled slot error (a share of d)
+            scores.append(result["success_rate"] - cfg.eval.selection_error_weight * settled)
+    success, settled = results[cfg.env.formation]
     return {
         "success": success,
         "settled_error": settled,
-        "selection_success": {name: s for name, (s, _) in successes.items()},
+        "selection_success": {name: s for name, (s, _) in results.items()},
         "score": sum(scores) / len(scores),
     }
 
