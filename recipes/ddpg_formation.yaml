@@ -15,6 +15,11 @@ env:
   num_envs: 64               # formations simulated in parallel
   overrides:                 # formation.EnvConfig fields; add others with +env.overrides.max_steps=300
     slot_error_scale: 2.0    # followers also see tanh(slot error / 2 m): +19 pts paper-3, +42 pts paper-9 (docs/training.md)
+    formation_scale_min: 0.6 # each training episode scales the slot distances by U(0.6, 2.5) ...
+    formation_scale_max: 2.5
+    bearing_jitter: 0.3      # ... and moves each slot bearing by U(-0.3, 0.3) rad
+    leader_sees_half_width: true  # the leader sees its formation's half-width ...
+    leader_clearance_weight: 0.5  # ... and is paid to keep that much room from obstacles
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
@@ -54,7 +59,7 @@ eval:
   num_layouts_during_training: 50   # validation layouts (disjoint from the bank) for those checks
   use_best: true             # report best.pt (best validation score) instead of the last weights
   selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
-  selection_formations: []     # more formations (not evaluated) whose mean score chooses best.pt
+  selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): best.pt by the mean score
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
   compare_classical: true    # add the classical controller's rows to the report
