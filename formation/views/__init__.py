@@ -127,7 +127,7 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
             low.append(0.0)
             high.append(float(env.radius) * cfg.formation_scale_max / cfg.sensing_range + 1.0)
     elif group == "followers":
-        d_min = float(env.slot_distance.min())
+        d_min = float(env.slot_distance.min()) * cfg.formation_scale_min
         err = 2.0 * math.sqrt(2.0) * p / d_min + 1.0  # |p* - p| <= |p_parent - p| + d
         vmax = cfg.follower_max_speed
         s_lo = min(cfg.leader_speed, cfg.follower_min_speed)
