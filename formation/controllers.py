@@ -458,13 +458,15 @@ class ClassicalController(TensorDictModuleBase):
             "inflation", self.min_clearance + levels * max(self.clearance - self.min_clearance, 0)
         )
         if leader_turn_limit is None:
-            r_max = float(self.formation.nominal_offsets().norm(dim=-1).max())
-            aware = (turn_speed_fraction * cfg.follower_max_speed - cfg.leader_speed) / r_max
+            aware = (
+                turn_speed_fraction * cfg.follower_max_speed - cfg.leader_speed
+            ) / self.formation.radius()
             leader_turn_limit = min(cfg.leader_max_turn_rate, max(aware, min_leader_turn_limit))
         self.leader_turn_limit = float(leader_turn_limit)
         if leader_turn_accel is None:
-            r_max = float(self.formation.nominal_offsets().norm(dim=-1).max())
-            leader_turn_accel = turn_accel_fraction * cfg.follower_max_accel / r_max
+            leader_turn_accel = (
+                turn_accel_fraction * cfg.follower_max_accel / self.formation.radius()
+            )
         self.leader_turn_accel = float(leader_turn_accel)
         # A follower of the leader: its observation carries the leader's last turn rate.
         self._leader_child = int(torch.nonzero(self.formation.parent_index == 0)[0, 0])

@@ -167,7 +167,7 @@ class FormationEnv(EnvBase):
         self._slot_distance = self.slot_distance.expand(b, -1)
         self._slot_bearing = self.slot_bearing.expand(b, -1)
         self._half_width = self.half_width.expand(b)
-        self.radius = self.formation.nominal_offsets().norm(dim=-1).max().to(dev)
+        self.radius = torch.tensor(self.formation.radius(), device=dev)
         self._radius = self.radius.expand(b)
         self._starts = self.starts.expand(b, -1, -1)
         n = self.num_vehicles

@@ -220,6 +220,10 @@ class Formation:
         """Largest lateral distance of a nominal slot from the leader's track, m."""
         return float(self.nominal_offsets()[:, 0].abs().max())
 
+    def radius(self) -> float:
+        """Largest distance of a nominal slot from the leader, m."""
+        return float(self.nominal_offsets().norm(dim=-1).max())
+
     def slots(self, position: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
         """Desired follower positions from every vehicle's *actual* pose.
 

@@ -162,3 +162,9 @@ def test_invalid_files(tmp_path, data, match):
     path.write_text(json.dumps(data))
     with pytest.raises(FormationError, match=match):
         Formation.from_file(path)
+
+
+def test_half_width_and_radius_of_paper_9():
+    f = Formation.preset("paper-9")
+    assert math.isclose(f.half_width(), 42.43, abs_tol=1e-2)  # F3 / F6, 3 x 20 / sqrt 2
+    assert math.isclose(f.radius(), math.hypot(42.43, 42.43), abs_tol=1e-2)
