@@ -440,9 +440,11 @@ class FormationEnv(EnvBase):
         timeout = (self.step_count >= cfg.max_steps) & (root_event == Event.NONE)
         root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
 
-        slots = self.formation_slots()
-        terms = self._reward_terms(slots, before, after, reached, collided, nearest_surface[:, 0])
-        return self._observe(vehicle_event, root_event, terms, slots, obstacle_block, pairwise)
+        slot_state = self._slot_state(pos, heading)
+        terms = self._reward_terms(
+            slot_state[2], before, after, reached, collided, nearest_surface[:, 0]
+        )
+        return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
     # ------------------------------------------------------------------ pieces of a step
     def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
@@ -499,12 +501,11 @@ class FormationEnv(EnvBase):
         return code
 
     def _reward_terms(
-        self, slots, before, after, reached, collided, nearest_surface
+        self, error, before, after, reached, collided, nearest_surface
     ) -> dict[str, dict[str, torch.Tensor]]:
-        """Reward terms of both groups; ``nearest_surface``: ``(B,)`` the leader's distance to
-        the nearest obstacle surface, m."""
+        """Reward terms of both groups; ``error``: ``(B, N)`` the followers' slot errors, m;
+        ``nearest_surface``: ``(B,)`` the leader's distance to the nearest obstacle surface, m."""
         cfg = self.config
-        error = planar_norm(slots - self.position[:, 1:])
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
@@ -525,6 +526,15 @@ class FormationEnv(EnvBase):
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},
             "followers": {k: v.unsqueeze(-1) for k, v in follow.items()},
         }
+
+    def _slot_state(
+        self, position: torch.Tensor, heading: torch.Tensor, envs: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(slots, slot - position, |slot - position|)``: ``(B, N, 2)``, ``(B, N, 2)``,
+        ``(B, N)``, world frame, m (arguments as :meth:`formation_slots`)."""
+        slots = self.formation_slots(position, heading, envs)
+        offset = slots - position[:, 1:]
+        return slots, offset, planar_norm(offset)
 
     def formation_slots(
         self,
@@ -553,7 +563,7 @@ class FormationEnv(EnvBase):
         vehicle_event: torch.Tensor,
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
-        slots: torch.Tensor | None = None,
+        slot_state: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
         obstacle_block: torch.Tensor | None = None,
         pairwise: tuple[torch.Tensor, torch.Tensor] | None = None,
         envs: torch.Tensor | None = None,
@@ -570,9 +580,9 @@ class FormationEnv(EnvBase):
         distance, half_width, radius = self._slot_distance, self._half_width, self._radius
         if envs is not None:
             distance, half_width, radius = distance[envs], half_width[envs], radius[envs]
-        if slots is None:
-            slots = self.formation_slots(pos, heading, envs)
-        slot_vec = slots - pos[:, 1:]
+        if slot_state is None:
+            slot_state = self._slot_state(pos, heading, envs)
+        slots, slot_vec, slot_error = slot_state
         if obstacle_block is None:
             obstacle_block = sense_obstacles(pos, heading, obstacles, cfg)[0]
         leader_obs = leader_observation(
@@ -630,7 +640,7 @@ class FormationEnv(EnvBase):
                 "heading": heading[:, 1:, None],
                 "speed": speed[:, 1:, None],
                 "slot": slots,
-                "slot_error": planar_norm(slot_vec, keepdim=True),
+                "slot_error": slot_error.unsqueeze(-1),
                 "event": vehicle_event[:, 1:, None],
                 "reward_terms": terms["followers"],
                 "done": done[:, 1:],
