@@ -16,7 +16,6 @@ __all__ = [
     "segment_point_distance_sq",
     "closest_approach_distance",
     "closest_approach_distance_sq",
-    "nearest_k",
     "smallest_k",
 ]
 
@@ -129,31 +128,6 @@ def closest_approach_distance_sq(
     t = (torch.addcmul(rx * dx, ry, dy) / drift_sq).neg_().clamp_(0.0, 1.0)
     gx, gy = torch.addcmul(rx, t, dx), torch.addcmul(ry, t, dy)
     return torch.addcmul(gx * gx, gy, gy)
-
-
-def nearest_k(
-    distance: torch.Tensor, k: int, valid: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices of the ``k`` smallest valid distances along the last axis, nearest first.
-
-    Args:
-        distance: ``(*batch, m)``.
-        k: how many to select; when ``m < k`` the result is padded with invalid entries.
-        valid: ``(*batch, m)`` bool, False for entries that must not be selected (out of range,
-            inactive, the vehicle itself); None: every finite entry is valid.
-
-    Returns:
-        ``(index, found)``: ``(*batch, k)`` long indices into the last axis (0 where nothing was
-        found) and ``(*batch, k)`` bool, True where a valid entry was selected.
-    """
-    masked = distance if valid is None else distance.masked_fill(~valid, float("inf"))
-    m = masked.shape[-1]
-    if m < k:
-        pad = masked.new_full((*masked.shape[:-1], k - m), float("inf"))
-        masked = torch.cat((masked, pad), dim=-1)
-    values, index = smallest_k(masked, k)
-    found = torch.isfinite(values)
-    return torch.where(found, index, torch.zeros_like(index)).clamp_max(m - 1), found
 
 
 def smallest_k(values: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,11 +1,12 @@
 import math
 
+import pytest
 import torch
 
 from formation.geometry import (
     closest_approach_distance,
-    nearest_k,
     segment_point_distance,
+    smallest_k,
     to_body_frame,
 )
 
@@ -56,8 +57,12 @@ def test_closest_approach_of_crossing_vehicles():
     assert math.isclose(float(closest_approach_distance(start, end)[0, 0, 1]), 4.0, rel_tol=1e-6)
 
 
-def test_nearest_k_orders_and_pads():
-    d = torch.tensor([[5.0, 1.0, 3.0]])
-    idx, found = nearest_k(d, 4, torch.tensor([[True, True, False]]))
-    assert idx[0, :2].tolist() == [1, 0]
-    assert found[0].tolist() == [True, True, False, False]
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_smallest_k_matches_a_sort(k):
+    gen = torch.Generator().manual_seed(k)
+    values = torch.rand(6, 5, 7, generator=gen)
+    values[0, 0, 2] = float("inf")  # infinite entries come last
+    got, index = smallest_k(values, k)
+    expected = torch.sort(values, dim=-1).values[..., :k]
+    assert torch.equal(got, expected)
+    assert torch.equal(torch.gather(values, -1, index), got)
