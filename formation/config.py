@@ -10,6 +10,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import torch
+
 __all__ = ["EnvConfig"]
 
 
@@ -71,6 +73,15 @@ class EnvConfig:
     follower_max_speed: float = 20.0
     initial_heading: float = math.pi / 2
     """rad, north [inferred]."""
+    leader_turn_speed_fraction: float = 0.0
+    """When > 0, the leader's action +-1 turns it at +-``clamp((this * follower_max_speed -
+    leader_speed) / R, leader_min_turn_range, leader_max_turn_rate)``, R the episode's formation
+    radius (its farthest slot from the leader), m: turning at omega moves that slot at about
+    ``leader_speed + omega * R``, kept at this share of the followers' top speed. The classical
+    controller's leader uses the same rule (its ``turn_speed_fraction``) [ours; 0: the leader's
+    full turn rate, SPEC.md §3]."""
+    leader_min_turn_range: float = 0.05
+    """Floor of that formation-aware turn range, rad/s [ours]."""
 
     # Sensing (§5)
     sensing_range: float = 100.0
@@ -85,6 +96,9 @@ class EnvConfig:
     leader_sees_radius: bool = False
     """Append the formation's radius (the farthest nominal slot from the leader) /
     sensing_range to the leader's observation, after the half-width [ours]."""
+    leader_sees_turn_range: bool = False
+    """Append the leader's turn range / leader_max_turn_rate (1 unless
+    leader_turn_speed_fraction is set) to its observation, after the radius [ours]."""
 
     # Training formations [ours]: all off by default, and always off in evaluation
     # (:meth:`EnvConfig.evaluation`)
@@ -155,6 +169,16 @@ class EnvConfig:
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
+            (
+                self.leader_turn_speed_fraction == 0
+                or self.leader_turn_speed_fraction * self.follower_max_speed > self.leader_speed,
+                "leader_turn_speed_fraction must be 0 (off) or leave the followers a speed "
+                "margin: leader_turn_speed_fraction * follower_max_speed > leader_speed",
+            ),
+            (
+                0 < self.leader_min_turn_range <= self.leader_max_turn_rate,
+                "need 0 < leader_min_turn_range <= leader_max_turn_rate",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -193,6 +217,16 @@ class EnvConfig:
             or self.formation_scale_max != 1.0
             or self.bearing_jitter != 0.0
         )
+
+    def leader_turn_range(self, radius: torch.Tensor) -> torch.Tensor:
+        """The leader's turn rate at action +-1, rad/s, for formations of radius ``radius`` (m,
+        any shape): ``leader_max_turn_rate`` unless ``leader_turn_speed_fraction`` is set."""
+        full = torch.full_like(radius, self.leader_max_turn_rate)
+        if self.leader_turn_speed_fraction == 0:
+            return full
+        spare = self.leader_turn_speed_fraction * self.follower_max_speed - self.leader_speed
+        aware = spare / radius.clamp_min(1e-6)
+        return aware.clamp(self.leader_min_turn_range, self.leader_max_turn_rate)
 
     def evaluation(self) -> EnvConfig:
         """This config with the training-only formation randomisation off: evaluations and

@@ -185,6 +185,15 @@ class FormationEnv(EnvBase):
         self.v_min[0] = self.v_max[0] = cfg.leader_speed
         self.initial_speed = torch.full((n,), cfg.follower_initial_speed, device=dev)
         self.initial_speed[0] = cfg.leader_speed
+        self._set_turn_range()
+
+    def _set_turn_range(self) -> None:
+        """``_turn_range`` ``(B, n)``: every vehicle's turn rate at action +-1 in the current
+        episodes, rad/s (the leader's follows its formation's radius when the config says so)."""
+        leader = self.config.leader_turn_range(self._radius).unsqueeze(-1)  # (B, 1)
+        self._turn_range = torch.cat(
+            (leader, self.max_turn_rate[1:].expand(self.num_envs, -1)), dim=-1
+        )
 
     def _formation_envelope(self, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Where the vehicles of any formation this env can draw may sit, relative to the leader.
@@ -235,6 +244,7 @@ class FormationEnv(EnvBase):
         radius = torch.zeros(self.num_envs, device=dev)
         radius[mask] = torch.linalg.vector_norm(offsets, dim=-1).amax(-1)
         self._radius = torch.where(mask, radius, self._radius)
+        self._set_turn_range()
         starts = self._starts.clone()
         starts[mask] = self.starts[0] + offsets * cfg.start_scale
         self._starts = starts
@@ -411,7 +421,7 @@ class FormationEnv(EnvBase):
         # Scale [-1, 1] actions to physical controls for all vehicles at once: (B, n).
         frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
         accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
-        omega = frac * self.max_turn_rate
+        omega = frac * self._turn_range
         accel = accel * cfg.follower_max_accel
 
         old_pos = self.position
@@ -578,8 +588,10 @@ class FormationEnv(EnvBase):
         b = pos.shape[0]
         idx = self.parent_index
         distance, half_width, radius = self._slot_distance, self._half_width, self._radius
+        turn_range = self._turn_range[:, 0]
         if envs is not None:
             distance, half_width, radius = distance[envs], half_width[envs], radius[envs]
+            turn_range = turn_range[envs]
         if slot_state is None:
             slot_state = self._slot_state(pos, heading, envs)
         slots, slot_vec, slot_error = slot_state
@@ -594,6 +606,7 @@ class FormationEnv(EnvBase):
             half_width.view(b, 1),
             cfg,
             radius.view(b, 1),
+            turn_range.view(b, 1),
         )
         follower_obs = follower_observation(
             slot_vec,

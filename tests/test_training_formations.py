@@ -104,3 +104,70 @@ def test_leader_turn_term_and_radius_observation():
     td["leader", "action"] = torch.zeros(1, 1, 1)  # straight on: no penalty
     td["followers", "action"] = torch.zeros(1, 8, 2)
     assert float(env.step(td)["next", "leader", "reward_terms", "turn"]) == 0.0
+
+
+@pytest.mark.parametrize(
+    "preset, radius",
+    [("paper-3", 20.0), ("paper-9", math.hypot(42.43, 42.43)), ("recursive-27", 140.0)],
+)
+def test_formation_aware_leader_turn_range(preset, radius):
+    env = FormationEnv(
+        preset,
+        num_envs=2,
+        obstacles=[],
+        seed=0,
+        leader_turn_speed_fraction=0.8,
+        leader_sees_turn_range=True,
+    )
+    cfg = env.config
+    expected = min(max((0.8 * 20.0 - 10.0) / radius, cfg.leader_min_turn_range), math.pi / 6)
+    td = env.reset()
+    seen = td["leader", "observation"][:, 0, -1]
+    assert torch.allclose(seen, torch.full((2,), expected / cfg.leader_max_turn_rate), atol=1e-4)
+    td["leader", "action"] = torch.tensor([[[1.0]], [[-0.5]]])
+    td["followers", "action"] = torch.zeros(2, env.num_followers, 2)
+    env.step(td)
+    assert torch.allclose(env.turn_rate[:, 0], torch.tensor([expected, -0.5 * expected]), atol=1e-5)
+    # the followers keep their full range; so does the leader with the option off
+    assert torch.allclose(env.turn_rate[:, 1:], torch.zeros(2, env.num_followers))
+    plain = FormationEnv(preset, num_envs=1, obstacles=[], seed=0)
+    td = plain.reset()
+    td["leader", "action"] = torch.ones(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, plain.num_followers, 2)
+    plain.step(td)
+    assert float(plain.turn_rate[0, 0]) == pytest.approx(math.pi / 6)
+
+
+def test_turn_range_follows_each_randomised_formation():
+    env = FormationEnv("paper-3", num_envs=64, seed=3, leader_turn_speed_fraction=1.0, **RANDOM)
+    env.reset()
+    expected = ((20.0 - 10.0) / env._radius).clamp(0.05, math.pi / 6)
+    assert torch.allclose(env._turn_range[:, 0], expected)
+    assert env._turn_range[:, 0].unique().numel() > 10  # radii differ per env
+
+
+def test_turn_range_fraction_must_leave_a_speed_margin():
+    with pytest.raises(ValueError, match="leader_turn_speed_fraction"):
+        EnvConfig(leader_turn_speed_fraction=0.5)  # 0.5 * 20 m/s is the leader's own speed
+    with pytest.raises(ValueError, match="leader_min_turn_range"):
+        EnvConfig(leader_min_turn_range=0.0)
+
+
+def test_classical_leader_drives_the_same_with_and_without_the_turn_range():
+    from formation.controllers import ClassicalController
+
+    paths = []
+    for fraction in (0.0, 1.0):
+        env = FormationEnv(
+            "paper-9", num_envs=1, obstacles=[], seed=0, leader_turn_speed_fraction=fraction
+        )
+        controller = ClassicalController(env)
+        td = env.reset()
+        turns = []
+        for _ in range(30):
+            td = env.step(controller(td))["next"]
+            turns.append(env.turn_rate[0, 0].clone())
+        paths.append(torch.stack(turns))
+    # its commands (its own soft limit, 0.1 rad/s here) lie inside both ranges; it does turn
+    assert paths[0].abs().max() > 0.05
+    assert torch.allclose(paths[0], paths[1], atol=1e-5)
