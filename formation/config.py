@@ -82,6 +82,12 @@ class EnvConfig:
     full turn rate, SPEC.md §3]."""
     leader_min_turn_range: float = 0.05
     """Floor of that formation-aware turn range, rad/s [ours]."""
+    leader_slot_accel: float = 0.0
+    """When > 0, the leader's turn rate changes by at most ``this / R`` rad/s per second (R the
+    episode's formation radius, m): a change of turn rate accelerates the farthest slot
+    sideways by about ``R`` times it, so this bounds that slot's acceleration, m/s^2; the
+    action then sets the turn rate the leader steers toward [ours; 0: SPEC.md §3, any turn
+    rate at any step]."""
 
     # Sensing (§5)
     sensing_range: float = 100.0
@@ -99,6 +105,8 @@ class EnvConfig:
     leader_sees_turn_range: bool = False
     """Append the leader's turn range / leader_max_turn_rate (1 unless
     leader_turn_speed_fraction is set) to its observation, after the radius [ours]."""
+    leader_sees_turn_rate: bool = False
+    """Append the leader's current turn rate / its turn range to its observation, last [ours]."""
 
     # Training formations [ours]: all off by default, and always off in evaluation
     # (:meth:`EnvConfig.evaluation`)
@@ -175,6 +183,7 @@ class EnvConfig:
                 "leader_turn_speed_fraction must be 0 (off) or leave the followers a speed "
                 "margin: leader_turn_speed_fraction * follower_max_speed > leader_speed",
             ),
+            (self.leader_slot_accel >= 0, "leader_slot_accel must be >= 0"),
             (
                 0 < self.leader_min_turn_range <= self.leader_max_turn_rate,
                 "need 0 < leader_min_turn_range <= leader_max_turn_rate",

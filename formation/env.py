@@ -190,10 +190,13 @@ class FormationEnv(EnvBase):
     def _set_turn_range(self) -> None:
         """``_turn_range`` ``(B, n)``: every vehicle's turn rate at action +-1 in the current
         episodes, rad/s (the leader's follows its formation's radius when the config says so)."""
-        leader = self.config.leader_turn_range(self._radius).unsqueeze(-1)  # (B, 1)
+        cfg = self.config
+        leader = cfg.leader_turn_range(self._radius).unsqueeze(-1)  # (B, 1)
         self._turn_range = torch.cat(
             (leader, self.max_turn_rate[1:].expand(self.num_envs, -1)), dim=-1
         )
+        # the leader's largest change of turn rate in one step, rad/s (B, 1)
+        self._leader_turn_step = (cfg.leader_slot_accel * cfg.dt / self._radius).unsqueeze(-1)
 
     def _formation_envelope(self, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Where the vehicles of any formation this env can draw may sit, relative to the leader.
@@ -422,6 +425,10 @@ class FormationEnv(EnvBase):
         frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
         accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
         omega = frac * self._turn_range
+        if cfg.leader_slot_accel > 0:
+            last, step = self.turn_rate[:, :1], self._leader_turn_step
+            leader = torch.minimum(torch.maximum(omega[:, :1], last - step), last + step)
+            omega = torch.cat((leader, omega[:, 1:]), dim=-1)
         accel = accel * cfg.follower_max_accel
 
         old_pos = self.position
@@ -607,6 +614,7 @@ class FormationEnv(EnvBase):
             cfg,
             radius.view(b, 1),
             turn_range.view(b, 1),
+            turn_rate[:, :1],
         )
         follower_obs = follower_observation(
             slot_vec,

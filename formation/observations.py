@@ -42,6 +42,7 @@ def leader_observation_size(config: EnvConfig) -> int:
         + int(config.leader_sees_half_width)
         + int(config.leader_sees_radius)
         + int(config.leader_sees_turn_range)
+        + int(config.leader_sees_turn_rate)
     )
 
 
@@ -206,15 +207,17 @@ def leader_observation(
     config: EnvConfig,
     radius: torch.Tensor | None = None,
     turn_range: torch.Tensor | None = None,
+    turn_rate: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Leader: distance to target / initial distance, sin and cos of the target's bearing in the
     body frame, the obstacle block (and optionally the formation's half-width and radius /
-    range, and its turn range / leader_max_turn_rate).
+    range, its turn range / leader_max_turn_rate, its turn rate / its turn range).
 
     Args:
         position: ``(B, 1, 2)``; heading: ``(B, 1)``; target: ``(2,)``;
         initial_distance: ``(B, 1)`` m; obstacle_block: ``(B, 1, K*4)``;
-        half_width, radius: ``(B, 1)`` m or None; turn_range: ``(B, 1)`` rad/s or None.
+        half_width, radius: ``(B, 1)`` m or None; turn_range, turn_rate: ``(B, 1)`` rad/s or
+        None.
 
     Returns:
         ``(B, 1, leader_observation_size(config))``.
@@ -235,6 +238,8 @@ def leader_observation(
         parts.append((radius / config.sensing_range).unsqueeze(-1))
     if config.leader_sees_turn_range:
         parts.append((turn_range / config.leader_max_turn_rate).unsqueeze(-1))
+    if config.leader_sees_turn_rate:
+        parts.append((turn_rate / turn_range).unsqueeze(-1))
     return torch.cat(parts, dim=-1)
 
 

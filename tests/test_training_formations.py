@@ -171,3 +171,28 @@ def test_classical_leader_drives_the_same_with_and_without_the_turn_range():
     # its commands (its own soft limit, 0.1 rad/s here) lie inside both ranges; it does turn
     assert paths[0].abs().max() > 0.05
     assert torch.allclose(paths[0], paths[1], atol=1e-5)
+
+
+def test_leader_slot_accel_limits_the_change_of_turn_rate():
+    env = FormationEnv(
+        "paper-3",
+        num_envs=1,
+        obstacles=[],
+        seed=0,
+        leader_slot_accel=4.0,
+        leader_sees_turn_rate=True,
+    )
+    step = 4.0 / 20.0 * env.config.dt  # radius 20 m: 0.1 rad/s per step
+    td = env.reset()
+    assert float(td["leader", "observation"][0, 0, -1]) == 0.0
+    seen = []
+    for command in (1.0, 1.0, -1.0, 0.05):
+        td["leader", "action"] = torch.full((1, 1, 1), command)
+        td["followers", "action"] = torch.zeros(1, 2, 2)
+        td = env.step(td)["next"]
+        seen.append(float(env.turn_rate[0, 0]))
+        observed = float(td["leader", "observation"][0, 0, -1])
+        assert observed == pytest.approx(seen[-1] / env.config.leader_max_turn_rate, abs=1e-6)
+    # toward +range by one step at a time, then back, then straight to a command within reach
+    expected = [step, 2 * step, step, 0.05 * env.config.leader_max_turn_rate]
+    assert seen == pytest.approx(expected, abs=1e-6)
