@@ -242,5 +242,12 @@ class EnvConfig:
         validations always use the formation exactly as given."""
         return self.replace(formation_scale_min=1.0, formation_scale_max=1.0, bearing_jitter=0.0)
 
+    def full_leader_steering(self) -> EnvConfig:
+        """This config with the formation-aware leader steering options off
+        (``leader_turn_speed_fraction``, ``leader_slot_accel``): the physics the classical
+        controller is compared in, since its leader has its own formation-aware limits and
+        takes the full turn rate when an obstacle needs it."""
+        return self.replace(leader_turn_speed_fraction=0.0, leader_slot_accel=0.0)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

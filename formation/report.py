@@ -15,6 +15,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from formation.config import EnvConfig  # noqa: E402
 from formation.evaluate import evaluate, to_markdown  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
 from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
@@ -177,11 +178,14 @@ def write_report(
     policies = {"ddpg": str(checkpoint)}
     if cfg.eval.compare_classical:
         policies["classical"] = "classical"
+    classical_config = (
+        None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
+    )
     results = [
         evaluate(
             spec,
             name,
-            config=env_config,
+            config=classical_config if label == "classical" else env_config,
             num_layouts=cfg.eval.num_layouts,
             device=cfg.device,
             formation_name=name,

@@ -196,3 +196,13 @@ def test_leader_slot_accel_limits_the_change_of_turn_rate():
     # toward +range by one step at a time, then back, then straight to a command within reach
     expected = [step, 2 * step, step, 0.05 * env.config.leader_max_turn_rate]
     assert seen == pytest.approx(expected, abs=1e-6)
+
+
+def test_full_leader_steering_turns_only_the_steering_limits_off():
+    cfg = EnvConfig(
+        leader_turn_speed_fraction=1.0, leader_slot_accel=5.0, leader_sees_turn_rate=True
+    )
+    plain = cfg.full_leader_steering()
+    assert plain.leader_turn_speed_fraction == 0.0 and plain.leader_slot_accel == 0.0
+    # observations keep their size: a checkpoint's policy would still load on it
+    assert plain.leader_sees_turn_rate
