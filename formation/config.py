@@ -82,6 +82,10 @@ class EnvConfig:
     full turn rate, SPEC.md §3]."""
     leader_min_turn_range: float = 0.05
     """Floor of that formation-aware turn range, rad/s [ours]."""
+    leader_turn_range_clips: bool = False
+    """How the formation-aware turn range applies: False scales the action (+-1 is the range);
+    True keeps +-1 at leader_max_turn_rate and clips the turn rate to the range, so that small
+    commands turn the leader alike in every formation [ours]."""
     leader_slot_accel: float = 0.0
     """When > 0, the leader's turn rate changes by at most ``this / R`` rad/s per second (R the
     episode's formation radius, m): a change of turn rate accelerates the farthest slot
@@ -236,6 +240,13 @@ class EnvConfig:
         spare = self.leader_turn_speed_fraction * self.follower_max_speed - self.leader_speed
         aware = spare / radius.clamp_min(1e-6)
         return aware.clamp(self.leader_min_turn_range, self.leader_max_turn_rate)
+
+    def leader_action_scale(self, radius: torch.Tensor) -> torch.Tensor:
+        """The leader's turn rate per unit of action, rad/s (before the clip to
+        :meth:`leader_turn_range`), for formations of radius ``radius`` (m, any shape)."""
+        if self.leader_turn_range_clips:
+            return torch.full_like(radius, self.leader_max_turn_rate)
+        return self.leader_turn_range(radius)
 
     def evaluation(self) -> EnvConfig:
         """This config with the training-only formation randomisation off: evaluations and

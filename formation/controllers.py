@@ -468,9 +468,9 @@ class ClassicalController(TensorDictModuleBase):
                 turn_accel_fraction * cfg.follower_max_accel / self.formation.radius()
             )
         self.leader_turn_accel = float(leader_turn_accel)
-        # the env's turn rate at leader action +-1 (formation-aware when the config says so)
+        # the env's leader turn rate per unit of action (formation-aware when the config says so)
         radius = torch.tensor(self.formation.radius())
-        self.leader_turn_range = float(cfg.leader_turn_range(radius))
+        self.leader_action_scale = float(cfg.leader_action_scale(radius))
         # A follower of the leader: its observation carries the leader's last turn rate.
         self._leader_child = int(torch.nonzero(self.formation.parent_index == 0)[0, 0])
         self.leader_heading_gain = float(leader_heading_gain)
@@ -796,7 +796,7 @@ class ClassicalController(TensorDictModuleBase):
             position, heading, speed, slot, parent_turn, obstacles
         )
         tensordict.set(
-            ("leader", "action"), (omega_l / self.leader_turn_range).clamp(-1, 1).unsqueeze(-1)
+            ("leader", "action"), (omega_l / self.leader_action_scale).clamp(-1, 1).unsqueeze(-1)
         )
         tensordict.set(
             ("followers", "action"),

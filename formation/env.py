@@ -188,13 +188,15 @@ class FormationEnv(EnvBase):
         self._set_turn_range()
 
     def _set_turn_range(self) -> None:
-        """``_turn_range`` ``(B, n)``: every vehicle's turn rate at action +-1 in the current
-        episodes, rad/s (the leader's follows its formation's radius when the config says so)."""
+        """``_turn_range`` ``(B, n)``: every vehicle's largest turn rate in the current episodes,
+        rad/s (the leader's follows its formation's radius when the config says so), and
+        ``_action_scale`` ``(B, n)``: its turn rate per unit of action."""
         cfg = self.config
+        followers = self.max_turn_rate[1:].expand(self.num_envs, -1)
         leader = cfg.leader_turn_range(self._radius).unsqueeze(-1)  # (B, 1)
-        self._turn_range = torch.cat(
-            (leader, self.max_turn_rate[1:].expand(self.num_envs, -1)), dim=-1
-        )
+        self._turn_range = torch.cat((leader, followers), dim=-1)
+        scale = cfg.leader_action_scale(self._radius).unsqueeze(-1)
+        self._action_scale = torch.cat((scale, followers), dim=-1)  # rad/s per unit action
         # the leader's largest change of turn rate in one step, rad/s (B, 1)
         self._leader_turn_step = (cfg.leader_slot_accel * cfg.dt / self._radius).unsqueeze(-1)
 
@@ -424,7 +426,12 @@ class FormationEnv(EnvBase):
         # Scale [-1, 1] actions to physical controls for all vehicles at once: (B, n).
         frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
         accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
-        omega = frac * self._turn_range
+        if cfg.leader_turn_range_clips:
+            omega = torch.minimum(
+                torch.maximum(frac * self._action_scale, -self._turn_range), self._turn_range
+            )
+        else:
+            omega = frac * self._turn_range
         if cfg.leader_slot_accel > 0:
             last, step = self.turn_rate[:, :1], self._leader_turn_step
             leader = torch.minimum(torch.maximum(omega[:, :1], last - step), last + step)

@@ -206,3 +206,20 @@ def test_full_leader_steering_turns_only_the_steering_limits_off():
     assert plain.leader_turn_speed_fraction == 0.0 and plain.leader_slot_accel == 0.0
     # observations keep their size: a checkpoint's policy would still load on it
     assert plain.leader_sees_turn_rate
+
+
+def test_turn_range_that_clips_keeps_small_commands_alike():
+    env = FormationEnv(
+        "paper-9",
+        num_envs=2,
+        obstacles=[],
+        seed=0,
+        leader_turn_speed_fraction=1.0,
+        leader_turn_range_clips=True,
+    )
+    full, limit = env.config.leader_max_turn_rate, 10.0 / math.hypot(42.43, 42.43)
+    td = env.reset()
+    td["leader", "action"] = torch.tensor([[[0.1]], [[-1.0]]])
+    td["followers", "action"] = torch.zeros(2, 8, 2)
+    env.step(td)
+    assert torch.allclose(env.turn_rate[:, 0], torch.tensor([0.1 * full, -limit]), atol=1e-4)
