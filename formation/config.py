@@ -139,6 +139,10 @@ class EnvConfig:
     """Weight of the leader's formation-aware turn term, ``-w * max(abs(omega) * R / (v_max -
     v) - 1, 0)^2``: turning at omega moves a slot R m away at about ``v + omega * R``, which
     followers can match only up to follower_max_speed [ours; 0: SPEC.md §7 as written]."""
+    leader_turn_change_weight: float = 0.0
+    """Weight of the leader's ``turn_change`` term, ``-w * ((omega_t - omega_{t-1}) / (2 *
+    leader_max_turn_rate))^2``: steering back and forth every step swings every slot sideways
+    [ours; 0: SPEC.md §7 as written]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1
@@ -181,6 +185,7 @@ class EnvConfig:
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
+            (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
             (
                 self.leader_turn_speed_fraction == 0
                 or self.leader_turn_speed_fraction * self.follower_max_speed > self.leader_speed,

@@ -443,6 +443,7 @@ class FormationEnv(EnvBase):
             old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
         )
         before = planar_norm(self.target - old_pos[:, 0])
+        turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * cfg.leader_max_turn_rate)
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
@@ -466,7 +467,7 @@ class FormationEnv(EnvBase):
 
         slot_state = self._slot_state(pos, heading)
         terms = self._reward_terms(
-            slot_state[2], before, after, reached, collided, nearest_surface[:, 0]
+            slot_state[2], before, after, reached, collided, nearest_surface[:, 0], turn_change
         )
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
@@ -525,10 +526,11 @@ class FormationEnv(EnvBase):
         return code
 
     def _reward_terms(
-        self, error, before, after, reached, collided, nearest_surface
+        self, error, before, after, reached, collided, nearest_surface, turn_change
     ) -> dict[str, dict[str, torch.Tensor]]:
         """Reward terms of both groups; ``error``: ``(B, N)`` the followers' slot errors, m;
-        ``nearest_surface``: ``(B,)`` the leader's distance to the nearest obstacle surface, m."""
+        ``nearest_surface``: ``(B,)`` the leader's distance to the nearest obstacle surface, m;
+        ``turn_change``: ``(B,)`` the leader's change of turn rate / (2 leader_max_turn_rate)."""
         cfg = self.config
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
@@ -544,6 +546,7 @@ class FormationEnv(EnvBase):
             nearest_surface / clearance,
             turn_speed,
             cfg,
+            turn_change,
         )
         follow = follower_terms(error, self._slot_distance, heading_error, collided[:, 1:], cfg)
         return {

@@ -12,7 +12,7 @@ from formation.config import EnvConfig
 
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
-LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn")
+LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn", "turn_change")
 FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
 
 
@@ -25,6 +25,7 @@ def leader_terms(
     clearance_fraction: torch.Tensor,
     turn_speed_fraction: torch.Tensor,
     config: EnvConfig,
+    turn_change_fraction: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
 
@@ -37,6 +38,8 @@ def leader_terms(
             clearance its formation needs (half-width + vehicle radius + margin).
         turn_speed_fraction: ``|omega| * R / (follower_max_speed - leader_speed)``, the speed the
             leader's turn asks of the farthest slot (R m away) over the followers' spare speed.
+        turn_change_fraction: ``(omega_t - omega_{t-1}) / (2 leader_max_turn_rate)``, in
+            [-1, 1] (None: 0).
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
@@ -45,8 +48,11 @@ def leader_terms(
         default: not in SPEC.md §7); ``clearance`` = -leader_clearance_weight * clamp(1 -
         clearance_fraction, 0, 1), room for the outer followers (0 by default); ``turn`` =
         -leader_turn_weight * max(turn_speed_fraction - 1, 0)^2, turns the followers can follow
-        (0 by default).
+        (0 by default); ``turn_change`` = -leader_turn_change_weight * turn_change_fraction^2,
+        no steering back and forth from step to step (0 by default).
     """
+    if turn_change_fraction is None:
+        turn_change_fraction = torch.zeros_like(turn_fraction)
     step = config.leader_speed * config.dt
     return {
         "progress": ((distance_before - distance_after) / step).clamp(-1.0, 1.0),
@@ -55,6 +61,7 @@ def leader_terms(
         "steering": -config.leader_steering_weight * turn_fraction.square(),
         "clearance": -config.leader_clearance_weight * (1.0 - clearance_fraction).clamp(0.0, 1.0),
         "turn": -config.leader_turn_weight * (turn_speed_fraction - 1.0).clamp_min(0.0).square(),
+        "turn_change": -config.leader_turn_change_weight * turn_change_fraction.square(),
     }
 
 

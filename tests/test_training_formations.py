@@ -223,3 +223,16 @@ def test_turn_range_that_clips_keeps_small_commands_alike():
     td["followers", "action"] = torch.zeros(2, 8, 2)
     env.step(td)
     assert torch.allclose(env.turn_rate[:, 0], torch.tensor([0.1 * full, -limit]), atol=1e-4)
+
+
+def test_leader_turn_change_term():
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, leader_turn_change_weight=0.5)
+    td = env.reset()
+    values = []
+    for command in (1.0, 1.0, -1.0):
+        td["leader", "action"] = torch.full((1, 1, 1), command)
+        td["followers", "action"] = torch.zeros(1, 2, 2)
+        td = env.step(td)["next"]
+        values.append(float(td["leader", "reward_terms", "turn_change"]))
+    # 0 -> full turn: half the range; a steady turn: nothing; full left -> full right: all of it
+    assert values == pytest.approx([-0.5 * 0.25, 0.0, -0.5], abs=1e-6)
