@@ -19,6 +19,7 @@ from formation.config import EnvConfig  # noqa: E402
 from formation.evaluate import evaluate, to_markdown  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
 from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
+from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
 
 __all__ = ["write_report", "plot_learning_curves", "plot_success_curve", "first_reaching"]
 
@@ -47,8 +48,7 @@ def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
     """Per-group returns, per-group reward terms, success rate and losses against frames."""
     keys = sorted({k for row in history for k in row})
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
-    leader_terms = ("progress", "goal", "collision", "steering")
-    follower_terms = ("formation", "heading", "in_slot", "collision")
+    leader_terms, follower_terms = LEADER_TERMS, FOLLOWER_TERMS
 
     def terms(group: str, names: Sequence[str]) -> list[str]:
         return [k for k in keys if k.startswith(f"train/{group}/") and k.split("/")[-1] in names]
