@@ -54,7 +54,7 @@ from formation.env import FormationEnv
 from formation.events import Event
 from formation.tree import PRESETS, Formation, FormationError, as_formation
 
-__all__ = ["evaluate", "to_markdown", "resolve_policy", "END_KINDS", "main"]
+__all__ = ["evaluate", "to_markdown", "resolve_policy", "LeaderSwap", "END_KINDS", "main"]
 
 END_KINDS = {
     "goal": Event.GOAL,
@@ -109,6 +109,23 @@ def resolve_policy(spec, env: FormationEnv):
             f"a policy must be 'classical', a checkpoint path or a module, got {spec!r}"
         )
     return spec
+
+
+class LeaderSwap:
+    """A policy whose leader action comes from one policy and follower actions from another.
+
+    For diagnosis: ``LeaderSwap(leader=classical, followers=ddpg)`` measures a learned follower
+    policy behind a smooth, obstacle-aware leader, apart from what its own leader does.
+    """
+
+    def __init__(self, leader, followers) -> None:
+        self.leader, self.followers = leader, followers
+
+    def __call__(self, tensordict):
+        action = self.leader(tensordict.clone()).get(("leader", "action"))
+        tensordict = self.followers(tensordict)
+        tensordict.set(("leader", "action"), action)
+        return tensordict
 
 
 def _policy_label(spec) -> str:
@@ -237,6 +254,7 @@ def evaluate(
     return_episodes: bool = False,
     formation_name: str | None = None,
     policy_name: str | None = None,
+    leader_policy=None,
 ) -> dict:
     """Runs ``policy`` for one episode on each bank layout and measures SPEC.md §9.
 
@@ -259,6 +277,9 @@ def evaluate(
         settle_time: the "after settling" statistics use the states with ``t >= settle_time``, s.
         return_episodes: also return per-episode arrays under ``"episodes"``.
         formation_name, policy_name: labels for the table (default: derived from the arguments).
+        leader_policy: if given (a policy or a :func:`resolve_policy` spec), it drives the leader
+            and ``policy`` only the followers (:class:`LeaderSwap`); the env config still comes
+            from ``config`` or ``policy``'s checkpoint.
 
     Returns:
         A JSON-serialisable dict: ``formation``, ``policy``, ``num_vehicles``, ``num_followers``,
@@ -283,12 +304,16 @@ def evaluate(
         tree, num_envs=b, obstacles=layouts, bank_offset=bank_offset, config=config, device=device
     )
     module = resolve_policy(policy, env)
+    label = policy_name or _policy_label(policy)
+    if leader_policy is not None:
+        module = LeaderSwap(resolve_policy(leader_policy, env), module)
+        label = policy_name or f"{label} (leader: {_policy_label(leader_policy)})"
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rec = _run_episodes(module, env)
     metrics = _metrics(rec, env, settle_time, int(bank_offset))
     result = {
         "formation": formation_name or _formation_label(formation),
-        "policy": policy_name or _policy_label(policy),
+        "policy": label,
         "num_vehicles": tree.num_vehicles,
         "num_followers": tree.num_followers,
         "levels": [int(v) for v in tree.levels],
@@ -484,6 +509,10 @@ def _parser() -> argparse.ArgumentParser:
     which.add_argument("--checkpoint", type=Path, help="a recipe checkpoint (.pt)")
     which.add_argument("--policy", choices=["classical"], help="a built-in controller")
     p.add_argument(
+        "--leader-policy",
+        help="drive the leader with this policy instead ('classical' or a checkpoint path)",
+    )
+    p.add_argument(
         "--formation",
         nargs="+",
         default=["paper-3"],
@@ -522,6 +551,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec = args.policy
     if args.num_layouts is not None and args.num_layouts < 1:
         parser.error("--num-layouts must be >= 1")
+    if args.leader_policy is not None and args.render is not None:
+        parser.error("--render draws the policy alone: leave out --leader-policy")
     formations = []
     for name in args.formation:
         try:
@@ -552,6 +583,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     settle_time=args.settle_time,
                     return_episodes=args.episodes,
                     formation_name=name,
+                    leader_policy=args.leader_policy,
                 )
             )
         except (ValueError, RuntimeError, KeyError) as err:

@@ -285,3 +285,36 @@ def test_cli_formation_file_and_json_list(tmp_path, capsys):
     assert [r["formation"] for r in results] == ["vee", "paper-3"]
     assert results[0]["num_vehicles"] == 5
     assert "| classical | vee (5) |" in capsys.readouterr().out
+
+
+def test_leader_policy_drives_only_the_leader():
+    cfg = EnvConfig(max_steps=120)
+    alone = evaluate("classical", "paper-3", config=cfg, num_layouts=3, layouts=[])
+    same = evaluate(
+        "classical", "paper-3", config=cfg, num_layouts=3, layouts=[], leader_policy="classical"
+    )
+    assert same["policy"] == "classical (leader: classical)"
+    assert same["formation_error"] == alone["formation_error"]
+    assert same["success_rate"] == alone["success_rate"] == 1.0
+    # a leader that never turns misses the north-east target; the classical followers still
+    # follow it (their slot errors stay small), while constant followers alone drift away
+    straight, short = ConstantPolicy(leader=0.0), dict(config=EnvConfig(max_steps=60))
+    kw = dict(num_layouts=3, layouts=[], settle_time=15.0, **short)
+    behind = evaluate("classical", "paper-3", leader_policy=straight, **kw)
+    assert behind["success_rate"] == 0.0
+    assert behind["policy"] == "classical (leader: ConstantPolicy)"
+    drifting = evaluate(straight, "paper-3", **kw)
+    settled = behind["formation_error"]["overall"]["settled_rel"]
+    assert settled < 0.05 < drifting["formation_error"]["overall"]["settled_rel"]
+
+
+def test_cli_leader_policy(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    args = ["--policy", "classical", "--formation", "paper-3", "--num-layouts", "2"]
+    assert (
+        main([*args, "--max-steps", "40", "--leader-policy", "classical", "--out", str(out)]) == 0
+    )
+    assert json.loads(out.read_text())[0]["policy"] == "classical (leader: classical)"
+    with pytest.raises(SystemExit):
+        main([*args, "--leader-policy", "classical", "--render", str(tmp_path)])
+    assert "--leader-policy" in capsys.readouterr().err
