@@ -20,6 +20,8 @@ env:
     bearing_jitter: 0.3      # ... and moves each slot bearing by U(-0.3, 0.3) rad
     leader_sees_half_width: true  # the leader sees its formation's half-width ...
     leader_clearance_weight: 0.5  # ... and is paid to keep that much room from obstacles
+    leader_turn_speed_fraction: 1.0  # the leader's turn range shrinks with its formation's radius R: (20 - 10 m/s) / R ...
+    leader_sees_turn_range: true     # ... and it sees that range (docs/training.md: paper-9 89 -> 91 %, seed 1 64 -> 87 %)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
