@@ -443,7 +443,9 @@ class FormationEnv(EnvBase):
             old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
         )
         before = planar_norm(self.target - old_pos[:, 0])
-        turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * cfg.leader_max_turn_rate)
+        turn_change = None  # the leader's change of turn rate, only where a term weighs it
+        if cfg.leader_turn_change_weight > 0:
+            turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * cfg.leader_max_turn_rate)
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
@@ -530,7 +532,8 @@ class FormationEnv(EnvBase):
     ) -> dict[str, dict[str, torch.Tensor]]:
         """Reward terms of both groups; ``error``: ``(B, N)`` the followers' slot errors, m;
         ``nearest_surface``: ``(B,)`` the leader's distance to the nearest obstacle surface, m;
-        ``turn_change``: ``(B,)`` the leader's change of turn rate / (2 leader_max_turn_rate)."""
+        ``turn_change``: ``(B,)`` the leader's change of turn rate / (2 leader_max_turn_rate), or
+        None (the term is off)."""
         cfg = self.config
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
