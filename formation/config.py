@@ -143,6 +143,11 @@ class EnvConfig:
     """Weight of the leader's ``turn_change`` term, ``-w * ((omega_t - omega_{t-1}) / (2 *
     leader_max_turn_rate))^2``: steering back and forth every step swings every slot sideways
     [ours; 0: SPEC.md §7 as written]."""
+    leader_turn_change_free_distance: float = 0.0
+    """When > 0, the ``turn_change`` term fades out near obstacles: it is multiplied by
+    ``clamp((s - c) / this, 0, 1)``, s and c as in the clearance term, m. Steering back and
+    forth costs the full weight in open space, and turning away from an obstacle costs
+    nothing [ours; 0: the full weight everywhere]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1
@@ -186,6 +191,10 @@ class EnvConfig:
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
             (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
+            (
+                self.leader_turn_change_free_distance >= 0,
+                "leader_turn_change_free_distance must be >= 0",
+            ),
             (
                 self.leader_turn_speed_fraction == 0
                 or self.leader_turn_speed_fraction * self.follower_max_speed > self.leader_speed,

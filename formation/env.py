@@ -540,6 +540,10 @@ class FormationEnv(EnvBase):
         clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
         spare = max(cfg.follower_max_speed - cfg.leader_speed, 1e-6)
         turn_speed = self.turn_rate[:, 0].abs() * self._radius / spare
+        gate = None
+        if turn_change is not None and cfg.leader_turn_change_free_distance > 0:
+            room = (nearest_surface - clearance) / cfg.leader_turn_change_free_distance
+            gate = room.clamp(0.0, 1.0)
         lead = leader_terms(
             before,
             after,
@@ -550,6 +554,7 @@ class FormationEnv(EnvBase):
             turn_speed,
             cfg,
             turn_change,
+            gate,
         )
         follow = follower_terms(error, self._slot_distance, heading_error, collided[:, 1:], cfg)
         return {

@@ -76,6 +76,7 @@ class EvalSection:
     use_best: bool = MISSING
     selection_error_weight: float = MISSING
     selection_formations: list[str] = MISSING
+    keep_validated: bool = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

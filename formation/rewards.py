@@ -26,6 +26,7 @@ def leader_terms(
     turn_speed_fraction: torch.Tensor,
     config: EnvConfig,
     turn_change_fraction: torch.Tensor | None = None,
+    turn_change_gate: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
 
@@ -40,6 +41,7 @@ def leader_terms(
             leader's turn asks of the farthest slot (R m away) over the followers' spare speed.
         turn_change_fraction: ``(omega_t - omega_{t-1}) / (2 leader_max_turn_rate)``, in
             [-1, 1] (None: 0).
+        turn_change_gate: multiplies the ``turn_change`` term, in [0, 1] (None: 1).
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
@@ -49,10 +51,14 @@ def leader_terms(
         clearance_fraction, 0, 1), room for the outer followers (0 by default); ``turn`` =
         -leader_turn_weight * max(turn_speed_fraction - 1, 0)^2, turns the followers can follow
         (0 by default); ``turn_change`` = -leader_turn_change_weight * turn_change_fraction^2,
-        no steering back and forth from step to step (0 by default).
+        no steering back and forth from step to step (0 by default), times
+        ``turn_change_gate``.
     """
     if turn_change_fraction is None:
         turn_change_fraction = torch.zeros_like(turn_fraction)
+    turn_change = -config.leader_turn_change_weight * turn_change_fraction.square()
+    if turn_change_gate is not None:
+        turn_change = turn_change * turn_change_gate
     step = config.leader_speed * config.dt
     return {
         "progress": ((distance_before - distance_after) / step).clamp(-1.0, 1.0),
@@ -61,7 +67,7 @@ def leader_terms(
         "steering": -config.leader_steering_weight * turn_fraction.square(),
         "clearance": -config.leader_clearance_weight * (1.0 - clearance_fraction).clamp(0.0, 1.0),
         "turn": -config.leader_turn_weight * (turn_speed_fraction - 1.0).clamp_min(0.0).square(),
-        "turn_change": -config.leader_turn_change_weight * turn_change_fraction.square(),
+        "turn_change": turn_change,
     }
 
 

@@ -160,6 +160,7 @@ def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
         "success": success,
         "settled_error": settled,
         "selection_success": {name: s for name, (s, _) in results.items()},
+        "selection_settled_error": {name: e for name, (_, e) in results.items()},
         "score": sum(scores) / len(scores),
     }
 
@@ -353,6 +354,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 row["eval/settled_error"] = result["settled_error"]
                 if result["score"] >= max(e["score"] for e in evals):
                     checkpoint(out / "best.pt")
+                if cfg.eval.keep_validated:
+                    checkpoint(out / "validated" / f"{frames}.pt")
             history.append(row)
             if logger is not None:
                 for key, value in row.items():

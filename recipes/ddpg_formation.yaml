@@ -62,6 +62,7 @@ eval:
   use_best: true             # report best.pt (best validation score) instead of the last weights
   selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
   selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): best.pt by the mean score
+  keep_validated: false      # also keep each validated policy as <run>/validated/<frames>.pt
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
   compare_classical: true    # add the classical controller's rows to the report

@@ -54,6 +54,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "eval.render=true",
         "eval.formations=[paper-3,paper-5]",
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
+        "eval.keep_validated=true",
     )
     for name in (
         "checkpoint.pt",
@@ -75,6 +76,13 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "paper-3",
         "recipes/formations/train-7.yaml",
     }
+    assert set(ckpt["evals"][0]["selection_settled_error"]) == set(
+        ckpt["evals"][0]["selection_success"]
+    )
+    # eval.keep_validated: one loadable policy per validation, named by its frame count
+    assert sorted(p.name for p in (out / "validated").iterdir()) == ["160.pt", "80.pt"]
+    kept = torch.load(out / "validated" / "80.pt", weights_only=True)
+    assert kept["counters"]["frames"] == 80
     results = json.loads((out / "results.json").read_text())
     assert {(r["policy"], r["formation"]) for r in results} == {
         ("ddpg", "paper-3"),

@@ -236,3 +236,30 @@ def test_leader_turn_change_term():
         values.append(float(td["leader", "reward_terms", "turn_change"]))
     # 0 -> full turn: half the range; a steady turn: nothing; full left -> full right: all of it
     assert values == pytest.approx([-0.5 * 0.25, 0.0, -0.5], abs=1e-6)
+
+
+def _reversal_penalty(obstacles, **overrides):
+    """The leader's turn_change term when it steers full left, then full right."""
+    env = FormationEnv("paper-3", num_envs=1, obstacles=obstacles, seed=0, **overrides)
+    td = env.reset()
+    for command in (1.0, -1.0):
+        td["leader", "action"] = torch.full((1, 1, 1), command)
+        td["followers", "action"] = torch.zeros(1, 2, 2)
+        td = env.step(td)["next"]
+    return float(td["leader", "reward_terms", "turn_change"]), env
+
+
+def test_leader_turn_change_fades_near_obstacles():
+    weights = dict(leader_turn_change_weight=0.5, leader_turn_change_free_distance=40.0)
+    open_space, _ = _reversal_penalty([], **weights)
+    assert open_space == pytest.approx(-0.5, abs=1e-6)  # nothing sensed: the full weight
+    close, _ = _reversal_penalty([(-200.0, -170.0, 8.0)], **weights)
+    assert close == 0.0  # inside the formation's clearance: turning is free
+    mid, env = _reversal_penalty([(-200.0, -145.0, 8.0)], **weights)
+    surface = torch.linalg.vector_norm(
+        torch.tensor([-200.0, -145.0]) - env.position[0, 0]
+    ) - 8.0
+    clearance = env._half_width[0] + env.config.vehicle_radius + env.config.leader_clearance_margin
+    expected = -0.5 * float(((surface - clearance) / 40.0).clamp(0.0, 1.0))
+    assert -0.5 < mid < 0.0
+    assert mid == pytest.approx(expected, abs=1e-5)
