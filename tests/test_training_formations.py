@@ -256,9 +256,7 @@ def test_leader_turn_change_fades_near_obstacles():
     close, _ = _reversal_penalty([(-200.0, -170.0, 8.0)], **weights)
     assert close == 0.0  # inside the formation's clearance: turning is free
     mid, env = _reversal_penalty([(-200.0, -145.0, 8.0)], **weights)
-    surface = torch.linalg.vector_norm(
-        torch.tensor([-200.0, -145.0]) - env.position[0, 0]
-    ) - 8.0
+    surface = torch.linalg.vector_norm(torch.tensor([-200.0, -145.0]) - env.position[0, 0]) - 8.0
     clearance = env._half_width[0] + env.config.vehicle_radius + env.config.leader_clearance_margin
     expected = -0.5 * float(((surface - clearance) / 40.0).clamp(0.0, 1.0))
     assert -0.5 < mid < 0.0
