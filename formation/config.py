@@ -111,6 +111,10 @@ class EnvConfig:
     leader_turn_speed_fraction is set) to its observation, after the radius [ours]."""
     leader_sees_turn_rate: bool = False
     """Append the leader's current turn rate / its turn range to its observation, last [ours]."""
+    follower_sees_walls: bool = False
+    """Followers also sense the map's edge, last in their observation: for the nearest vertical
+    and the nearest horizontal edge, the nearest point of that edge in the body frame / range
+    and its distance / range ((0, 0, 1) when farther than the range) [ours]."""
 
     # Training formations [ours]: all off by default, and always off in evaluation
     # (:meth:`EnvConfig.evaluation`)

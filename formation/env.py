@@ -34,6 +34,7 @@ from formation.observations import (
     obstacle_offsets,
     pairwise_offsets,
     sense_obstacles,
+    wall_features,
 )
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS, follower_terms, leader_terms
 from formation.scenario import (
@@ -645,6 +646,7 @@ class FormationEnv(EnvBase):
             obstacle_block[:, 1:],
             neighbour_features(pos, heading, cfg, pairwise),
             cfg,
+            wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)

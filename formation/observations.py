@@ -21,18 +21,23 @@ __all__ = [
     "obstacle_features",
     "sense_obstacles",
     "neighbour_features",
+    "wall_features",
     "leader_observation",
     "follower_observation",
     "leader_observation_size",
     "follower_observation_size",
     "OBSTACLE_FEATURES",
     "NEIGHBOUR_FEATURES",
+    "WALL_FEATURES",
 ]
 
 OBSTACLE_FEATURES = 4
 """Per sensed obstacle: centre (forward, left) / range, surface distance / range, radius / range."""
 NEIGHBOUR_FEATURES = 3
 """Per sensed vehicle: relative position (forward, left) / range, distance / range."""
+WALL_FEATURES = 6
+"""The nearest vertical and horizontal map edge: nearest point (forward, left) / range and
+distance / range, each."""
 
 
 def leader_observation_size(config: EnvConfig) -> int:
@@ -52,6 +57,7 @@ def follower_observation_size(config: EnvConfig) -> int:
         + (2 if config.slot_error_scale > 0 else 0)
         + OBSTACLE_FEATURES * config.num_sensed_obstacles
         + NEIGHBOUR_FEATURES * config.num_sensed_neighbours
+        + (WALL_FEATURES if config.follower_sees_walls else 0)
     )
 
 
@@ -197,6 +203,34 @@ def neighbour_features(
     return torch.cat((forward * scale, left * scale, distance), dim=-1)
 
 
+def wall_features(position: torch.Tensor, heading: torch.Tensor, config: EnvConfig) -> torch.Tensor:
+    """The nearest vertical (x = ±map_half_size) and horizontal (y = ±map_half_size) map edge.
+
+    Args:
+        position: ``(B, n, 2)`` world frame, m; heading: ``(B, n)`` rad.
+
+    Returns:
+        ``(B, n, 6)``: forward and left components of the nearest point of the nearest vertical
+        edge in the body frame / range, of the nearest point of the nearest horizontal edge, then
+        the two distances / range (inside the map: ``map_half_size - |x|`` and
+        ``map_half_size - |y|``). An edge farther than the sensing range reads forward 0, left 0,
+        distance 1.
+    """
+    rng, half = config.sensing_range, config.map_half_size
+    x, y = position[..., 0], position[..., 1]
+    gap_x, gap_y = half - x.abs(), half - y.abs()
+    # the nearest edge point lies straight out along x (or y), on the side of the nearer edge
+    to_x = torch.copysign(gap_x, x) * (gap_x < rng) / rng
+    to_y = torch.copysign(gap_y, y) * (gap_y < rng) / rng
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    zero = torch.zeros_like(to_x)
+    fx, lx = body_components(to_x, zero, cos, sin)
+    fy, ly = body_components(zero, to_y, cos, sin)
+    return torch.stack(
+        (fx, lx, fy, ly, gap_x.clamp_max(rng) / rng, gap_y.clamp_max(rng) / rng), dim=-1
+    )
+
+
 def leader_observation(
     position: torch.Tensor,
     heading: torch.Tensor,
@@ -254,16 +288,19 @@ def follower_observation(
     obstacle_block: torch.Tensor,
     neighbour_block: torch.Tensor,
     config: EnvConfig,
+    wall_block: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
-    block, the neighbour block and, when ``slot_error_scale > 0``, ``tanh(error /
-    slot_error_scale)`` in the body frame.
+    block, the neighbour block, when ``slot_error_scale > 0`` ``tanh(error /
+    slot_error_scale)`` in the body frame and, when ``follower_sees_walls``, the wall block.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
             parent_turn_fraction: ``(B, N)``; distance: ``(N,)`` m;
-        obstacle_block: ``(B, N, K*4)``; neighbour_block: ``(B, N, K'*3)``.
+        obstacle_block: ``(B, N, K*4)``; neighbour_block: ``(B, N, K'*3)``;
+        wall_block: ``(B, N, 6)`` (:func:`wall_features`), required when
+            ``config.follower_sees_walls``.
 
     Returns:
         ``(B, N, follower_observation_size(config))``.
@@ -288,4 +325,8 @@ def follower_observation(
             torch.tanh(forward / config.slot_error_scale).unsqueeze(-1),
             torch.tanh(left / config.slot_error_scale).unsqueeze(-1),
         ]
+    if config.follower_sees_walls:
+        if wall_block is None:
+            raise ValueError("config.follower_sees_walls needs the wall_block")
+        parts.append(wall_block)
     return torch.cat(parts, dim=-1)

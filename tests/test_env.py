@@ -296,3 +296,27 @@ def test_slot_error_matches_slot():
     # start: the formation shrunk by 1/sqrt(2), so every error is d (1 - 1/sqrt(2))
     expected = env.slot_distance * (1 - 1 / math.sqrt(2))
     assert torch.allclose(td["followers", "slot_error"][0, :, 0], expected, atol=1e-3)
+
+
+def test_followers_see_the_walls_last():
+    """follower_sees_walls appends the wall block of the followers' own positions."""
+    from formation.observations import wall_features
+
+    plain = FormationEnv("paper-3", num_envs=3, seed=0)
+    check_env_specs(FormationEnv("paper-3", num_envs=3, follower_sees_walls=True), seed=1)
+    env = FormationEnv("paper-3", num_envs=3, seed=0, follower_sees_walls=True)
+    size = plain.observation_spec["followers", "observation"].shape[-1]
+    assert env.observation_spec["followers", "observation"].shape[-1] == size + 6
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(td.update(act(env, 0.3, [0.5, -0.2])))["next"]
+    obs = td["followers", "observation"]
+    walls = wall_features(env.position[:, 1:], env.heading[:, 1:], env.config)
+    assert torch.equal(obs[..., size:], walls)
+    # the vehicles start near the south-west corner (-200, -200): both edges are in range
+    assert (obs[..., -2:] < 1).all()
+    # the other features are the plain env's, same seed and actions
+    td = plain.reset()
+    for _ in range(3):
+        td = plain.step(td.update(act(plain, 0.3, [0.5, -0.2])))["next"]
+    assert torch.equal(obs[..., :size], td["followers", "observation"])

@@ -1,4 +1,4 @@
-"""The obstacle and neighbour blocks against a plain per-vehicle reference and hand-made scenes."""
+"""The obstacle, neighbour and wall blocks against a plain per-vehicle reference and hand-made scenes."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from formation.config import EnvConfig
-from formation.observations import neighbour_features, obstacle_features
+from formation.observations import neighbour_features, obstacle_features, wall_features
 from formation.scenario import INACTIVE
 
 CFG = EnvConfig()
@@ -98,3 +98,20 @@ def test_neighbour_block_matches_reference(n):
         for j in range(1, n):
             expected = reference_neighbours(pos[e].tolist(), heading[e].tolist(), j, CFG)
             np.testing.assert_allclose(block[e, j - 1].numpy(), expected, atol=2e-6)
+
+
+def test_wall_block_in_a_hand_made_scene():
+    """Near the east edge heading north, in the south-west corner heading east, mid-map."""
+    pos = torch.tensor([[[240.0, 0.0], [-245.0, -230.0], [0.0, 0.0]]])
+    heading = torch.tensor([[math.pi / 2, 0.0, 1.0]])
+    block = wall_features(pos, heading, CFG)
+    assert block.shape == (1, 3, 6)
+    expected = [
+        # edge x = 250 is 10 m east: to the right of a vehicle heading north; y edges out of range
+        [0.0, -0.1, 0.0, 0.0, 0.1, 1.0],
+        # edge x = -250 is 5 m behind, edge y = -250 is 20 m to the right
+        [-0.05, 0.0, 0.0, -0.2, 0.05, 0.2],
+        # nothing within the 100 m range
+        [0.0, 0.0, 0.0, 0.0, 1.0, 1.0],
+    ]
+    np.testing.assert_allclose(block[0].numpy(), expected, atol=1e-6)
