@@ -126,6 +126,10 @@ class EnvConfig:
     """Every episode adds an offset drawn uniformly from [-this, this] rad to each follower's
     slot bearing (kept only where no two slots come closer than the formation's
     min_separation) [ours]."""
+    extra_training_obstacles: int = 0
+    """Every random layout has this many more discs than [min_obstacles, max_obstacles], drawn
+    the same way, so that followers far from the leader's path meet obstacles in training; the
+    evaluation and validation banks never have them [ours]."""
 
     # Rewards (§7)
     goal_reward: float = 100.0
@@ -191,6 +195,7 @@ class EnvConfig:
                 "need 0 < formation_scale_min <= formation_scale_max",
             ),
             (0 <= self.bearing_jitter < math.pi / 2, "need 0 <= bearing_jitter < pi/2"),
+            (self.extra_training_obstacles >= 0, "extra_training_obstacles must be >= 0"),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
@@ -267,9 +272,14 @@ class EnvConfig:
         return self.leader_turn_range(radius)
 
     def evaluation(self) -> EnvConfig:
-        """This config with the training-only formation randomisation off: evaluations and
-        validations always use the formation exactly as given."""
-        return self.replace(formation_scale_min=1.0, formation_scale_max=1.0, bearing_jitter=0.0)
+        """This config with the training-only randomisation off: evaluations and validations
+        always use the formation exactly as given, on layouts without extra obstacles."""
+        return self.replace(
+            formation_scale_min=1.0,
+            formation_scale_max=1.0,
+            bearing_jitter=0.0,
+            extra_training_obstacles=0,
+        )
 
     def full_leader_steering(self) -> EnvConfig:
         """This config with the formation-aware leader steering options off

@@ -220,8 +220,9 @@ def wall_features(position: torch.Tensor, heading: torch.Tensor, config: EnvConf
     x, y = position[..., 0], position[..., 1]
     gap_x, gap_y = half - x.abs(), half - y.abs()
     # the nearest edge point lies straight out along x (or y), on the side of the nearer edge
-    to_x = torch.copysign(gap_x, x) * (gap_x < rng) / rng
-    to_y = torch.copysign(gap_y, y) * (gap_y < rng) / rng
+    # (outside the map, at an out-of-map end, gap < 0 and the point lies behind the vehicle)
+    to_x = torch.where(x >= 0, gap_x, -gap_x) * (gap_x < rng) / rng
+    to_y = torch.where(y >= 0, gap_y, -gap_y) * (gap_y < rng) / rng
     cos, sin = torch.cos(heading), torch.sin(heading)
     zero = torch.zeros_like(to_x)
     fx, lx = body_components(to_x, zero, cos, sin)

@@ -45,7 +45,8 @@ def sample_layouts(
 ) -> torch.Tensor:
     """Draws ``num`` random layouts at once (SPEC.md §2).
 
-    Each layout has between ``min_obstacles`` and ``max_obstacles`` discs of radius
+    Each layout has between ``min_obstacles`` and ``max_obstacles`` (each plus
+    ``extra_training_obstacles``) discs of radius
     ``[min_obstacle_radius, max_obstacle_radius]``, centres uniform over the map, none
     overlapping another (plus ``obstacle_gap``), none closer than ``start_clearance`` to the
     leader's start or ``target_clearance`` to the target (surface distances). Rejection sampling
@@ -58,14 +59,16 @@ def sample_layouts(
         leader_start: ``(2,)`` the leader's start, m.
 
     Returns:
-        ``(num, max_obstacles, 3)`` discs ``(x, y, r)``, inactive entries as described above.
+        ``(num, max_obstacles + extra_training_obstacles, 3)`` discs ``(x, y, r)``, inactive
+        entries as described above.
     """
-    m_max, t = config.max_obstacles, _CANDIDATES
+    extra = config.extra_training_obstacles
+    m_max, t = config.max_obstacles + extra, _CANDIDATES
     layouts = _inactive((num, max(m_max, 1)), device)
     if m_max == 0 or num == 0:
         return layouts
     count = torch.randint(
-        config.min_obstacles, m_max + 1, (num,), generator=generator, device=device
+        config.min_obstacles + extra, m_max + 1, (num,), generator=generator, device=device
     )
     half = config.map_half_size
     target = torch.tensor(config.target, device=device)
@@ -101,6 +104,7 @@ VALIDATION_START = 100_000
 
 @functools.lru_cache(maxsize=8)
 def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
+    config = config.replace(extra_training_obstacles=0)  # the banks are never denser
     start = torch.tensor(config.leader_start)
     layouts = []
     for i in range(first, first + size):

@@ -1,4 +1,4 @@
-"""The obstacle, neighbour and wall blocks against a plain per-vehicle reference and hand-made scenes."""
+"""The obstacle, neighbour and wall blocks against a per-vehicle reference and hand-made scenes."""
 
 import math
 

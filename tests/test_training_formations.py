@@ -1,4 +1,4 @@
-"""Randomised training formations and the leader's clearance term (EnvConfig options)."""
+"""Training-only options (randomised formations, extra obstacles) and the leader's reward terms."""
 
 import math
 
@@ -55,6 +55,30 @@ def test_default_config_keeps_the_formation_and_evaluation_turns_randomisation_o
     cfg = EnvConfig(**RANDOM)
     assert cfg.randomizes_formation and not cfg.evaluation().randomizes_formation
     assert cfg.evaluation().replace(**RANDOM) == cfg
+
+
+def test_extra_training_obstacles_only_in_random_layouts():
+    from formation.scenario import INACTIVE, evaluation_bank, validation_bank
+
+    env = FormationEnv("paper-3", num_envs=200, seed=0, extra_training_obstacles=4)
+    env.reset()
+    active = (env.obstacles[..., 0] < INACTIVE).sum(-1)  # (B,)
+    assert env.obstacles.shape[1] == 12
+    assert int(active.min()) >= 7  # a disc is left out when none of its candidates fits
+    assert int(active.max()) == 12 and float(active.float().mean()) > 9.0
+    plain = FormationEnv("paper-3", num_envs=200, seed=0)
+    plain.reset()
+    assert (
+        float(active.float().mean())
+        > float((plain.obstacles[..., 0] < INACTIVE).sum(-1).float().mean()) + 3
+    )
+    # the banks, and what the evaluation and validation run on, never have them
+    cfg = EnvConfig(extra_training_obstacles=4)
+    assert torch.equal(evaluation_bank(cfg), evaluation_bank(EnvConfig()))
+    assert torch.equal(validation_bank(cfg, 10), validation_bank(EnvConfig(), 10))
+    assert cfg.evaluation().extra_training_obstacles == 0
+    with pytest.raises(ValueError, match="extra_training_obstacles"):
+        EnvConfig(extra_training_obstacles=-1)
 
 
 def test_randomised_formations_need_random_layouts():

@@ -177,11 +177,24 @@ def test_step_errors():
         env.step({"leader_0": [0.0], "follower_0": [0.0], "follower_1": [0.0, 0.0]})
 
 
+# the recipe's observation options and the other optional features
+OPTIONS = dict(
+    slot_error_scale=2.0,
+    leader_sees_half_width=True,
+    leader_sees_radius=True,
+    leader_turn_speed_fraction=1.0,
+    leader_sees_turn_range=True,
+    leader_sees_turn_rate=True,
+    follower_sees_walls=True,
+)
+
+
+@pytest.mark.parametrize("options", [{}, OPTIONS], ids=["spec", "options"])
 @pytest.mark.parametrize("preset", PRESETS)
-def test_observation_bounds_hold_on_random_rollouts(preset):
+def test_observation_bounds_hold_on_random_rollouts(preset, options):
     """Random actions drive followers far from their slots (|error| / d up to ~25 here): the
     bounds are the geometric ones, not [-1, 1], and they hold."""
-    env = FormationEnv(preset, num_envs=16, seed=3)
+    env = FormationEnv(preset, num_envs=16, seed=3, **options)
     td = env.rollout(250, break_when_any_done=False)
     for group in ("leader", "followers"):
         lo, hi = observation_bounds(env, group)

@@ -126,6 +126,12 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         if cfg.leader_sees_radius:
             low.append(0.0)
             high.append(float(env.radius) * cfg.formation_scale_max / cfg.sensing_range + 1.0)
+        if cfg.leader_sees_turn_range:  # the range / leader_max_turn_rate
+            low.append(0.0)
+            high.append(1.0)
+        if cfg.leader_sees_turn_rate:  # omega / its range; omega never leaves the range
+            low.append(-1.0)
+            high.append(1.0)
     elif group == "followers":
         d_min = float(env.slot_distance.min()) * cfg.formation_scale_min
         err = 2.0 * math.sqrt(2.0) * p / d_min + 1.0  # |p* - p| <= |p_parent - p| + d
@@ -141,6 +147,10 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         if cfg.slot_error_scale > 0:  # tanh of the slot error in the body frame
             low += [-1.0, -1.0]
             high += [1.0, 1.0]
+        if cfg.follower_sees_walls:  # (forward, left) x 2 edges, then 2 distances
+            beyond = (p - cfg.map_half_size) / cfg.sensing_range  # one step out of the map
+            low += [-1.0] * 4 + [-beyond] * 2
+            high += [1.0] * 4 + [1.0] * 2
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]
