@@ -246,6 +246,11 @@ class EnvConfig:
         return dataclasses.replace(self, **changes)
 
     @property
+    def layout_size(self) -> int:
+        """Disc entries of a random layout: ``max_obstacles + extra_training_obstacles``."""
+        return self.max_obstacles + self.extra_training_obstacles
+
+    @property
     def randomizes_formation(self) -> bool:
         """Whether episodes draw a scaled / jittered version of the formation."""
         return (

@@ -280,8 +280,7 @@ class FormationEnv(EnvBase):
                 "formation as given; use config.evaluation() for fixed layouts"
             )
         if obstacles is None:
-            m = cfg.max_obstacles + cfg.extra_training_obstacles
-            layouts = explicit_layout([], cfg).expand(b, max(m, 1), 3)
+            layouts = explicit_layout([], cfg).expand(b, max(cfg.layout_size, 1), 3)
         elif isinstance(obstacles, str):
             if obstacles not in ("bank", "validation"):
                 raise ValueError(

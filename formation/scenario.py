@@ -59,11 +59,11 @@ def sample_layouts(
         leader_start: ``(2,)`` the leader's start, m.
 
     Returns:
-        ``(num, max_obstacles + extra_training_obstacles, 3)`` discs ``(x, y, r)``, inactive
-        entries as described above.
+        ``(num, config.layout_size, 3)`` discs ``(x, y, r)``, inactive entries as described
+        above.
     """
     extra = config.extra_training_obstacles
-    m_max, t = config.max_obstacles + extra, _CANDIDATES
+    m_max, t = config.layout_size, _CANDIDATES
     layouts = _inactive((num, max(m_max, 1)), device)
     if m_max == 0 or num == 0:
         return layouts
@@ -104,7 +104,7 @@ VALIDATION_START = 100_000
 
 @functools.lru_cache(maxsize=8)
 def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
-    config = config.replace(extra_training_obstacles=0)  # the banks are never denser
+    config = config.evaluation()  # never the training-only options (extra obstacles)
     start = torch.tensor(config.leader_start)
     layouts = []
     for i in range(first, first + size):
