@@ -130,6 +130,13 @@ class EnvConfig:
     """Every random layout has this many more discs than [min_obstacles, max_obstacles], drawn
     the same way, so that followers far from the leader's path meet obstacles in training; the
     evaluation and validation banks never have them [ours]."""
+    follower_only_obstacles: int = 0
+    """Every random layout also has this many discs that only the followers sense and collide
+    with (drawn like the others, last in ``env.obstacles``); the leader's sensors, collision
+    test and rewards ignore them, so the followers meet obstacles that the leader's path does
+    not clear while the leader's task stays as it is; never in evaluation. The classical
+    controller, which reads every disc of ``env.obstacles``, treats them as ordinary ones
+    [ours]."""
 
     # Rewards (§7)
     goal_reward: float = 100.0
@@ -196,6 +203,7 @@ class EnvConfig:
             ),
             (0 <= self.bearing_jitter < math.pi / 2, "need 0 <= bearing_jitter < pi/2"),
             (self.extra_training_obstacles >= 0, "extra_training_obstacles must be >= 0"),
+            (self.follower_only_obstacles >= 0, "follower_only_obstacles must be >= 0"),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
@@ -278,12 +286,14 @@ class EnvConfig:
 
     def evaluation(self) -> EnvConfig:
         """This config with the training-only randomisation off: evaluations and validations
-        always use the formation exactly as given, on layouts without extra obstacles."""
+        always use the formation exactly as given, on layouts without extra or follower-only
+        obstacles."""
         return self.replace(
             formation_scale_min=1.0,
             formation_scale_max=1.0,
             bearing_jitter=0.0,
             extra_training_obstacles=0,
+            follower_only_obstacles=0,
         )
 
     def full_leader_steering(self) -> EnvConfig:

@@ -26,6 +26,7 @@ from formation.geometry import (
     segment_point_distance_sq,
 )
 from formation.observations import (
+    ObstacleOffsets,
     follower_observation,
     follower_observation_size,
     leader_observation,
@@ -68,6 +69,10 @@ class FormationEnv(EnvBase):
     A vehicle is ``terminated`` only by its own event (the leader: the target or its own
     collision; a follower: its own collision); every other vehicle of an episode that ended is
     ``truncated`` (SPEC.md §7). All vehicles of a formation reset together.
+
+    ``env.obstacles`` ``(num_envs, M, 3)`` holds the current discs ``(x, y, r)``, world frame,
+    m. With ``follower_only_obstacles = k`` (random layouts only) its last k discs are the
+    follower-only ones, which the leader never senses nor hits.
 
     Args:
         formation: a :class:`~formation.tree.Formation`, a preset name (``"paper-9"``) or a
@@ -279,8 +284,21 @@ class FormationEnv(EnvBase):
                 "random obstacle layouts (obstacles=None): a fixed layout is cleared around the "
                 "formation as given; use config.evaluation() for fixed layouts"
             )
+        # Follower-only discs (training only) are the last ones of a random layout; the leader's
+        # row of every vehicle-disc quantity masks them out (_obstacle_offsets, _collisions).
+        self._follower_only = cfg.follower_only_obstacles if self._random_layouts else 0
+        self._leader_blind = None
         if obstacles is None:
-            layouts = explicit_layout([], cfg).expand(b, max(cfg.layout_size, 1), 3)
+            size = max(cfg.layout_size, 1) + self._follower_only
+            layouts = explicit_layout([], cfg).expand(b, size, 3)
+            if self._follower_only:
+                k = self._follower_only
+                self._follower_disc_config = cfg.replace(
+                    min_obstacles=k, max_obstacles=k, extra_training_obstacles=0
+                )
+                blind = torch.zeros(1, self.num_vehicles, size, dtype=torch.bool)
+                blind[0, 0, size - k :] = True
+                self._leader_blind = blind.to(self.device)
         elif isinstance(obstacles, str):
             if obstacles not in ("bank", "validation"):
                 raise ValueError(
@@ -414,6 +432,11 @@ class FormationEnv(EnvBase):
             k = int(mask.sum())
             if k:
                 new = sample_layouts(k, cfg, self._gen, self.starts[0], self.device)
+                if self._follower_only:
+                    extra = sample_layouts(
+                        k, self._follower_disc_config, self._gen, self.starts[0], self.device
+                    )
+                    new = torch.cat((new, extra), dim=1)
                 starts = self._starts[mask] if cfg.randomizes_formation else self.starts
                 new = clear_starts(new, starts, self._start_clearance())
                 self.obstacles[mask] = new
@@ -451,7 +474,7 @@ class FormationEnv(EnvBase):
         self.step_count = self.step_count + 1
 
         obstacle_block, nearest_surface = sense_obstacles(
-            pos, heading, self.obstacles, cfg, obstacle_offsets(pos, self.obstacles)
+            pos, heading, self.obstacles, cfg, self._obstacle_offsets(pos, self.obstacles)
         )
         pairwise = pairwise_offsets(pos)
         vehicle_event = self._collisions(old_pos, pos, nearest_surface, pairwise)  # 0 or a code
@@ -475,6 +498,14 @@ class FormationEnv(EnvBase):
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
     # ------------------------------------------------------------------ pieces of a step
+    def _obstacle_offsets(self, pos: torch.Tensor, obstacles: torch.Tensor) -> ObstacleOffsets:
+        """:func:`~formation.observations.obstacle_offsets`, with the follower-only discs at
+        infinite distance from the leader, so that it never senses them."""
+        offsets = obstacle_offsets(pos, obstacles)
+        if self._leader_blind is None:
+            return offsets
+        return offsets._replace(distance=offsets.distance.masked_fill(self._leader_blind, math.inf))
+
     def _check_actions(self, a_l: torch.Tensor, a_f: torch.Tensor) -> None:
         for name, a, width in (("leader", a_l, 1), ("followers", a_f, 2)):
             expected = (self.num_envs, 1 if name == "leader" else self.num_followers, width)
@@ -506,7 +537,10 @@ class FormationEnv(EnvBase):
         centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
         reach = (radii + r).unsqueeze(1)  # (B, 1, M)
         at_next = nearest_surface < r
-        along = (segment_point_distance_sq(old_pos, pos, centres) < reach * reach).any(-1)
+        route = segment_point_distance_sq(old_pos, pos, centres)  # (B, n, M)
+        if self._leader_blind is not None:
+            route = route.masked_fill(self._leader_blind, math.inf)
+        along = (route < reach * reach).any(-1)
         i, j, flat = self._pair_i, self._pair_j, self._pair_flat
         x0, y0 = old_pos[..., 0], old_pos[..., 1]
         gap_sq = closest_approach_distance_sq(  # (B, pairs)
@@ -622,7 +656,8 @@ class FormationEnv(EnvBase):
             slot_state = self._slot_state(pos, heading, envs)
         slots, slot_vec, slot_error = slot_state
         if obstacle_block is None:
-            obstacle_block = sense_obstacles(pos, heading, obstacles, cfg)[0]
+            offsets = self._obstacle_offsets(pos, obstacles)
+            obstacle_block = sense_obstacles(pos, heading, obstacles, cfg, offsets)[0]
         leader_obs = leader_observation(
             pos[:, :1],
             heading[:, :1],

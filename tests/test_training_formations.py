@@ -1,4 +1,5 @@
-"""Training-only options (randomised formations, extra obstacles) and the leader's reward terms."""
+"""Training-only options (randomised formations, extra and follower-only obstacles) and the
+leader's reward terms."""
 
 import math
 
@@ -285,3 +286,59 @@ def test_leader_turn_change_fades_near_obstacles():
     expected = -0.5 * float(((surface - clearance) / 40.0).clamp(0.0, 1.0))
     assert -0.5 < mid < 0.0
     assert mid == pytest.approx(expected, abs=1e-5)
+
+
+def _one_disc_env(index: int, disc: tuple[float, float, float]) -> FormationEnv:
+    """paper-3, one follower-only disc per layout, every disc inactive but ``index``."""
+    from formation.scenario import INACTIVE
+
+    env = FormationEnv("paper-3", num_envs=1, seed=0, follower_only_obstacles=1)
+    env.reset()
+    env.obstacles[..., :2] = INACTIVE
+    env.obstacles[..., 2] = 0.0
+    env.obstacles[0, index] = torch.tensor(disc)
+    return env
+
+
+def _zero_step(env: FormationEnv):
+    """The next state after one step with zero actions, from the current (just reset) state."""
+    zeros = torch.zeros(1, env.num_vehicles, dtype=torch.int64)
+    td = env._observe(zeros, zeros[:, 0], terms=None)  # env.reset() would draw a new layout
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    return env.step(td)["next"]
+
+
+def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
+    from formation.events import Event
+    from formation.scenario import INACTIVE
+
+    env = FormationEnv("paper-3", num_envs=100, seed=0, follower_only_obstacles=3)
+    env.reset()
+    assert env.obstacles.shape[1] == 8 + 3
+    assert int((env.obstacles[:, 8:, 0] < INACTIVE).sum(-1).min()) >= 1
+    # the banks (and so evaluation and validation) never have them
+    bank = FormationEnv("paper-3", num_envs=2, obstacles="bank", follower_only_obstacles=3)
+    assert bank.obstacles.shape[1] == 8 and bank._leader_blind is None
+    assert EnvConfig(follower_only_obstacles=3).evaluation().follower_only_obstacles == 0
+    with pytest.raises(ValueError, match="follower_only_obstacles"):
+        EnvConfig(follower_only_obstacles=-1)
+
+    leader = _one_disc_env(0, (0.0, 0.0, 0.0)).position[0, 0]
+    follower = _one_disc_env(0, (0.0, 0.0, 0.0)).position[0, 1]
+    ahead = (float(leader[0]), float(leader[1]) + 40.0, 15.0)
+    empty = _zero_step(_one_disc_env(0, (INACTIVE, INACTIVE, 0.0)))
+    blind = _zero_step(_one_disc_env(8, ahead))  # the last disc: follower-only
+    seen = _zero_step(_one_disc_env(0, ahead))  # a regular disc at the same place
+    assert torch.equal(blind["leader", "observation"], empty["leader", "observation"])
+    assert torch.equal(blind["leader", "reward"], empty["leader", "reward"])
+    assert not torch.equal(seen["leader", "observation"], empty["leader", "observation"])
+    assert torch.equal(blind["followers", "observation"], seen["followers", "observation"])
+    assert not torch.equal(blind["followers", "observation"], empty["followers", "observation"])
+    # driving through it: the leader never collides, a follower on it does
+    on_leader = (float(leader[0]), float(leader[1]) + 5.0, 3.0)
+    assert int(_zero_step(_one_disc_env(8, on_leader))["leader", "event"]) == 0
+    assert int(_zero_step(_one_disc_env(0, on_leader))["leader", "event"]) == Event.OBSTACLE
+    on_follower = (float(follower[0]), float(follower[1]) + 5.0, 3.0)
+    hit = _zero_step(_one_disc_env(8, on_follower))
+    assert int(hit["followers", "event"][0, 0, 0]) == Event.OBSTACLE
