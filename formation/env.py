@@ -72,7 +72,9 @@ class FormationEnv(EnvBase):
 
     ``env.obstacles`` ``(num_envs, M, 3)`` holds the current discs ``(x, y, r)``, world frame,
     m. With ``follower_only_obstacles = k`` (random layouts only) its last k discs are the
-    follower-only ones, which the leader never senses nor hits.
+    follower-only ones: the leader never senses them; a follower senses them and pays the
+    collision penalty when it comes into contact with one, but no event is raised and the
+    episode goes on.
 
     Args:
         formation: a :class:`~formation.tree.Formation`, a preset name (``"paper-9"``) or a
@@ -287,6 +289,7 @@ class FormationEnv(EnvBase):
         # Follower-only discs (training only) are the last ones of a random layout; the leader's
         # row of every vehicle-disc quantity masks them out (_obstacle_offsets, _collisions).
         self._follower_only = cfg.follower_only_obstacles if self._random_layouts else 0
+        self._is_follower = torch.arange(self.num_vehicles, device=self.device) > 0
         self._leader_blind = None
         if obstacles is None:
             size = max(cfg.layout_size, 1) + self._follower_only
@@ -390,6 +393,8 @@ class FormationEnv(EnvBase):
         self.speed = torch.zeros(b, n, device=dev)
         self.turn_rate = torch.zeros(b, n, device=dev)  # last applied omega, rad/s
         self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
+        # touching a follower-only disc at the last step (B, n), so that entering one pays once
+        self.follower_only_contact = torch.zeros(b, n, dtype=torch.bool, device=dev)
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _set_seed(self, seed: int | None) -> None:
@@ -428,6 +433,7 @@ class FormationEnv(EnvBase):
         self.speed = torch.where(m, self.initial_speed, self.speed)
         self.turn_rate = torch.where(m, torch.zeros_like(self.turn_rate), self.turn_rate)
         self.step_count = torch.where(mask, torch.zeros_like(self.step_count), self.step_count)
+        self.follower_only_contact = self.follower_only_contact & ~m
         if self._random_layouts:
             k = int(mask.sum())
             if k:
@@ -473,11 +479,12 @@ class FormationEnv(EnvBase):
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
+        offsets = self._obstacle_offsets(pos, self.obstacles)
         obstacle_block, nearest_surface = sense_obstacles(
-            pos, heading, self.obstacles, cfg, self._obstacle_offsets(pos, self.obstacles)
+            pos, heading, self.obstacles, cfg, offsets
         )
         pairwise = pairwise_offsets(pos)
-        vehicle_event = self._collisions(old_pos, pos, nearest_surface, pairwise)  # 0 or a code
+        vehicle_event = self._collisions(old_pos, pos, nearest_surface, pairwise, offsets)
         collided = vehicle_event > 0
         after = planar_norm(self.target - pos[:, 0])
         reached = (after <= cfg.target_radius) & ~collided[:, 0]
@@ -492,8 +499,11 @@ class FormationEnv(EnvBase):
         root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
 
         slot_state = self._slot_state(pos, heading)
+        penalised = collided
+        if self._follower_only:
+            penalised = collided | self._entered_follower_only(old_pos, pos, offsets)
         terms = self._reward_terms(
-            slot_state[2], before, after, reached, collided, nearest_surface[:, 0], turn_change
+            slot_state[2], before, after, reached, penalised, nearest_surface[:, 0], turn_change
         )
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
@@ -523,24 +533,30 @@ class FormationEnv(EnvBase):
         pos: torch.Tensor,
         nearest_surface: torch.Tensor,
         pairwise: tuple[torch.Tensor, torch.Tensor],
+        offsets: ObstacleOffsets,
     ) -> torch.Tensor:
         """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none).
+
+        Follower-only discs never give a code (:meth:`_entered_follower_only`).
 
         Args:
             old_pos, pos: ``(B, n, 2)`` positions before and after the step, m.
             nearest_surface: ``(B, n)`` from each vehicle's new position to the nearest
                 obstacle surface, m (:func:`~formation.observations.sense_obstacles`).
             pairwise: :func:`~formation.observations.pairwise_offsets` of ``pos``.
+            offsets: :meth:`_obstacle_offsets` of ``pos``.
         """
         cfg = self.config
         r = cfg.vehicle_radius
         centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
+        if self._follower_only:  # the ordinary discs only
+            m = radii.shape[-1] - self._follower_only
+            centres, radii = centres[:, :m], radii[:, :m]
+            at_next = (offsets.distance[..., :m] - radii.unsqueeze(1)).amin(-1) < r
+        else:
+            at_next = nearest_surface < r
         reach = (radii + r).unsqueeze(1)  # (B, 1, M)
-        at_next = nearest_surface < r
-        route = segment_point_distance_sq(old_pos, pos, centres)  # (B, n, M)
-        if self._leader_blind is not None:
-            route = route.masked_fill(self._leader_blind, math.inf)
-        along = (route < reach * reach).any(-1)
+        along = (segment_point_distance_sq(old_pos, pos, centres) < reach * reach).any(-1)
         i, j, flat = self._pair_i, self._pair_j, self._pair_flat
         x0, y0 = old_pos[..., 0], old_pos[..., 1]
         gap_sq = closest_approach_distance_sq(  # (B, pairs)
@@ -561,6 +577,23 @@ class FormationEnv(EnvBase):
         ):  # the last write wins: highest priority last
             code = torch.where(hit, int(event), code)
         return code
+
+    def _entered_follower_only(
+        self, old_pos: torch.Tensor, pos: torch.Tensor, offsets: ObstacleOffsets
+    ) -> torch.Tensor:
+        """``(B, n)`` bool: the vehicles that came into contact with a follower-only disc at this
+        step (at the next state or along the route; never the leader). Such a contact costs the
+        follower the collision penalty once but ends nothing: the episode, and the leader's
+        task, go on as if the disc were not there. Updates ``follower_only_contact``."""
+        r, k = self.config.vehicle_radius, self._follower_only
+        discs = self.obstacles[:, -k:]
+        reach = (discs[..., 2] + r).unsqueeze(1)  # (B, 1, k)
+        at_next = (offsets.distance[..., -k:] - discs[..., 2].unsqueeze(1)).amin(-1) < r
+        along = (segment_point_distance_sq(old_pos, pos, discs[..., :2]) < reach * reach).any(-1)
+        contact = (at_next | along) & self._is_follower
+        entered = contact & ~self.follower_only_contact
+        self.follower_only_contact = contact
+        return entered
 
     def _reward_terms(
         self, error, before, after, reached, collided, nearest_surface, turn_change

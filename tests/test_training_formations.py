@@ -335,10 +335,23 @@ def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
     assert not torch.equal(seen["leader", "observation"], empty["leader", "observation"])
     assert torch.equal(blind["followers", "observation"], seen["followers", "observation"])
     assert not torch.equal(blind["followers", "observation"], empty["followers", "observation"])
-    # driving through it: the leader never collides, a follower on it does
+    # driving through it: the leader never collides; a follower pays the penalty on contact,
+    # once, and nothing ends
     on_leader = (float(leader[0]), float(leader[1]) + 5.0, 3.0)
     assert int(_zero_step(_one_disc_env(8, on_leader))["leader", "event"]) == 0
     assert int(_zero_step(_one_disc_env(0, on_leader))["leader", "event"]) == Event.OBSTACLE
-    on_follower = (float(follower[0]), float(follower[1]) + 5.0, 3.0)
-    hit = _zero_step(_one_disc_env(8, on_follower))
-    assert int(hit["followers", "event"][0, 0, 0]) == Event.OBSTACLE
+    on_follower = (float(follower[0]), float(follower[1]) + 2.5, 0.4)  # crossed on the route
+    env = _one_disc_env(8, on_follower)
+    first = _zero_step(env)
+    assert int(first["followers", "event"].abs().sum()) == 0 and not bool(first["done"])
+    assert float(first["followers", "reward_terms", "collision"][0, 0, 0]) == -100.0
+    assert float(first["followers", "reward_terms", "collision"][0, 1, 0]) == 0.0
+    assert bool(env.follower_only_contact[0, 1])
+    td = first.clone()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    env.obstacles[0, 8, :2] = env.position[0, 1]  # still in contact at the next step
+    second = env.step(td)["next"]
+    assert float(second["followers", "reward_terms", "collision"].abs().sum()) == 0.0
+    regular = _zero_step(_one_disc_env(0, on_follower))
+    assert int(regular["followers", "event"][0, 0, 0]) == Event.ROUTE and bool(regular["done"])
