@@ -131,12 +131,13 @@ class EnvConfig:
     the same way, so that followers far from the leader's path meet obstacles in training; the
     evaluation and validation banks never have them [ours]."""
     follower_only_obstacles: int = 0
-    """Every random layout also has this many discs that only the followers sense and collide
-    with (drawn like the others, last in ``env.obstacles``); the leader's sensors, collision
-    test and rewards ignore them, so the followers meet obstacles that the leader's path does
-    not clear while the leader's task stays as it is; never in evaluation. The classical
-    controller, which reads every disc of ``env.obstacles``, treats them as ordinary ones
-    [ours]."""
+    """Every random layout also has this many discs (drawn the same way, last in
+    ``env.obstacles``) that only the followers sense. A follower that comes into contact with
+    one pays the collision penalty once, and nothing ends; the leader's sensors, collision
+    tests and rewards ignore them. The followers so meet obstacles that the leader's path does
+    not clear while the leader's task, episodes included, stays as it is; never in evaluation.
+    The classical controller, which reads every disc of ``env.obstacles``, treats them as
+    ordinary ones [ours]."""
 
     # Rewards (§7)
     goal_reward: float = 100.0
