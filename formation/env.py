@@ -286,8 +286,9 @@ class FormationEnv(EnvBase):
                 "random obstacle layouts (obstacles=None): a fixed layout is cleared around the "
                 "formation as given; use config.evaluation() for fixed layouts"
             )
-        # Follower-only discs (training only) are the last ones of a random layout; the leader's
-        # row of every vehicle-disc quantity masks them out (_obstacle_offsets, _collisions).
+        # Follower-only discs (training only) are the last k of a random layout: the leader never
+        # senses them (_obstacle_offsets), they raise no event (_collisions), and a follower's
+        # contact with one costs it the collision penalty (_entered_follower_only).
         self._follower_only = cfg.follower_only_obstacles if self._random_layouts else 0
         self._is_follower = torch.arange(self.num_vehicles, device=self.device) > 0
         self._leader_blind = None
