@@ -290,7 +290,6 @@ class FormationEnv(EnvBase):
         # senses them (_obstacle_offsets), they raise no event (_collisions), and a follower's
         # contact with one costs it the collision penalty (_entered_follower_only).
         self._follower_only = cfg.follower_only_obstacles if self._random_layouts else 0
-        self._is_follower = torch.arange(self.num_vehicles, device=self.device) > 0
         self._leader_blind = None
         if obstacles is None:
             size = max(cfg.layout_size, 1) + self._follower_only
@@ -394,8 +393,8 @@ class FormationEnv(EnvBase):
         self.speed = torch.zeros(b, n, device=dev)
         self.turn_rate = torch.zeros(b, n, device=dev)  # last applied omega, rad/s
         self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
-        # touching a follower-only disc at the last step (B, n), so that entering one pays once
-        self.follower_only_contact = torch.zeros(b, n, dtype=torch.bool, device=dev)
+        # each follower touching a follower-only disc at the last step (B, N): entering pays once
+        self.follower_only_contact = torch.zeros(b, n - 1, dtype=torch.bool, device=dev)
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _set_seed(self, seed: int | None) -> None:
@@ -502,7 +501,8 @@ class FormationEnv(EnvBase):
         slot_state = self._slot_state(pos, heading)
         penalised = collided
         if self._follower_only:
-            penalised = collided | self._entered_follower_only(old_pos, pos, offsets)
+            entered = self._entered_follower_only(old_pos, pos, offsets)
+            penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         terms = self._reward_terms(
             slot_state[2], before, after, reached, penalised, nearest_surface[:, 0], turn_change
         )
@@ -549,15 +549,12 @@ class FormationEnv(EnvBase):
         """
         cfg = self.config
         r = cfg.vehicle_radius
-        centres, radii = self.obstacles[..., :2], self.obstacles[..., 2]
+        discs, surface = self.obstacles, nearest_surface
         if self._follower_only:  # the ordinary discs only
-            m = radii.shape[-1] - self._follower_only
-            centres, radii = centres[:, :m], radii[:, :m]
-            at_next = (offsets.distance[..., :m] - radii.unsqueeze(1)).amin(-1) < r
-        else:
-            at_next = nearest_surface < r
-        reach = (radii + r).unsqueeze(1)  # (B, 1, M)
-        along = (segment_point_distance_sq(old_pos, pos, centres) < reach * reach).any(-1)
+            k = self._follower_only
+            discs = discs[:, :-k]
+            surface = (offsets.distance[..., :-k] - discs[:, None, :, 2]).amin(-1)
+        at_next, along = self._disc_contact(old_pos, pos, discs, surface)
         i, j, flat = self._pair_i, self._pair_j, self._pair_flat
         x0, y0 = old_pos[..., 0], old_pos[..., 1]
         gap_sq = closest_approach_distance_sq(  # (B, pairs)
@@ -579,19 +576,28 @@ class FormationEnv(EnvBase):
             code = torch.where(hit, int(event), code)
         return code
 
+    def _disc_contact(
+        self, old_pos: torch.Tensor, pos: torch.Tensor, discs: torch.Tensor, surface: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which vehicles touch one of ``discs`` ``(B, m, 3)``: ``(B, n)`` bool at the next state
+        (``surface``: ``(B, n)`` each new position's distance to the nearest of their surfaces,
+        m), and ``(B, n)`` bool along the route from ``old_pos`` to ``pos`` ``(B, n, 2)``, m."""
+        r = self.config.vehicle_radius
+        reach = (discs[..., 2] + r).unsqueeze(1)  # (B, 1, m)
+        along = (segment_point_distance_sq(old_pos, pos, discs[..., :2]) < reach * reach).any(-1)
+        return surface < r, along
+
     def _entered_follower_only(
         self, old_pos: torch.Tensor, pos: torch.Tensor, offsets: ObstacleOffsets
     ) -> torch.Tensor:
-        """``(B, n)`` bool: the vehicles that came into contact with a follower-only disc at this
-        step (at the next state or along the route; never the leader). Such a contact costs the
-        follower the collision penalty once but ends nothing: the episode, and the leader's
-        task, go on as if the disc were not there. Updates ``follower_only_contact``."""
-        r, k = self.config.vehicle_radius, self._follower_only
-        discs = self.obstacles[:, -k:]
-        reach = (discs[..., 2] + r).unsqueeze(1)  # (B, 1, k)
-        at_next = (offsets.distance[..., -k:] - discs[..., 2].unsqueeze(1)).amin(-1) < r
-        along = (segment_point_distance_sq(old_pos, pos, discs[..., :2]) < reach * reach).any(-1)
-        contact = (at_next | along) & self._is_follower
+        """``(B, N)`` bool: the followers that came into contact with a follower-only disc at
+        this step (at the next state or along the route). Such a contact costs the follower the
+        collision penalty once but ends nothing: the episode, and the leader's task, go on as if
+        the disc were not there. Updates ``follower_only_contact``."""
+        discs = self.obstacles[:, -self._follower_only :]
+        surface = (offsets.distance[:, 1:, -self._follower_only :] - discs[:, None, :, 2]).amin(-1)
+        at_next, along = self._disc_contact(old_pos[:, 1:], pos[:, 1:], discs, surface)
+        contact = at_next | along
         entered = contact & ~self.follower_only_contact
         self.follower_only_contact = contact
         return entered

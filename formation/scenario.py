@@ -104,7 +104,7 @@ VALIDATION_START = 100_000
 
 @functools.lru_cache(maxsize=8)
 def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
-    config = config.evaluation()  # never the training-only options (extra obstacles)
+    config = config.evaluation()  # never the training-only options (extra, follower-only discs)
     start = torch.tensor(config.leader_start)
     layouts = []
     for i in range(first, first + size):

@@ -346,11 +346,11 @@ def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
     assert int(first["followers", "event"].abs().sum()) == 0 and not bool(first["done"])
     assert float(first["followers", "reward_terms", "collision"][0, 0, 0]) == -100.0
     assert float(first["followers", "reward_terms", "collision"][0, 1, 0]) == 0.0
-    assert bool(env.follower_only_contact[0, 1])
+    assert env.follower_only_contact[0].tolist() == [True, False]
     td = first.clone()
     td["leader", "action"] = torch.zeros(1, 1, 1)
     td["followers", "action"] = torch.zeros(1, 2, 2)
-    env.obstacles[0, 8, :2] = env.position[0, 1]  # still in contact at the next step
+    env.obstacles[0, 8, :2] = env.position[0, 1]  # the first follower: still in contact
     second = env.step(td)["next"]
     assert float(second["followers", "reward_terms", "collision"].abs().sum()) == 0.0
     regular = _zero_step(_one_disc_env(0, on_follower))
