@@ -8,7 +8,7 @@ loads unchanged into a formation of 8 or 80 (:func:`load_policy`).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +25,7 @@ __all__ = [
     "make_policy",
     "load_policy",
     "load_checkpoint",
+    "average_weights",
     "GROUPS",
 ]
 
@@ -100,6 +101,41 @@ def make_critic(env, group: str, net: NetworkConfig | None = None) -> ValueOpera
 def make_policy(env, net: NetworkConfig | None = None) -> TensorDictSequential:
     """Both groups' actors in one module: a TorchRL policy for ``env``."""
     return TensorDictSequential(*(make_actor(env, g, net) for g in GROUPS))
+
+
+def average_weights(
+    snapshots: Sequence[Mapping[str, Mapping[str, torch.Tensor]]],
+) -> dict[str, dict[str, torch.Tensor]]:
+    """The element-wise mean of several snapshots of both groups' actor weights.
+
+    Args:
+        snapshots: one or more ``{group: actor.state_dict()}``, oldest first, all of the same
+            networks.
+
+    Returns:
+        ``{group: state_dict}``: floating-point entries averaged over the snapshots, any other
+        entry taken from the newest. A new dict; the snapshots are not changed.
+
+    Raises:
+        ValueError: no snapshot, or snapshots whose groups or entries differ.
+    """
+    if not snapshots:
+        raise ValueError("average_weights needs at least one snapshot")
+    newest = snapshots[-1]
+    for snap in snapshots:
+        if snap.keys() != newest.keys() or any(snap[g].keys() != newest[g].keys() for g in newest):
+            raise ValueError("average_weights: the snapshots hold different networks")
+    out = {}
+    for group, state in newest.items():
+        out[group] = {
+            key: (
+                torch.stack([snap[group][key] for snap in snapshots]).mean(0)
+                if value.is_floating_point()
+                else value.clone()
+            )
+            for key, value in state.items()
+        }
+    return out
 
 
 CHECKPOINT_FORMAT = "formation-ddpg/2"

@@ -35,6 +35,7 @@ from formation.models import (
     CHECKPOINT_FORMAT,
     GROUPS,
     NetworkConfig,
+    average_weights,
     load_checkpoint,
     make_actor,
     make_critic,
@@ -63,10 +64,16 @@ def check_config(cfg: DictConfig) -> None:
         "buffer.memory_size": cfg.buffer.memory_size,
         "buffer.batch_size": cfg.buffer.batch_size,
         "optim.updates_per_batch": cfg.optim.updates_per_batch,
+        "eval.average_validations": cfg.eval.average_validations,
     }
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
+    if cfg.eval.average_validations > 1 and not cfg.eval.interval_frames:
+        raise ValueError(
+            "eval.average_validations > 1 averages the weights of validations: "
+            "it needs eval.interval_frames > 0"
+        )
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
     EnvConfig().replace(**OmegaConf.to_container(cfg.env.overrides))  # names a mistyped key
@@ -125,25 +132,22 @@ def group_batch(batch, group: str):
     return batch.select(*keys).reshape(-1)
 
 
-def validate(policy, env_config: EnvConfig, cfg: DictConfig) -> dict:
-    """Deterministic policy over the validation layouts (never the evaluation bank), on the
-    training formation and on ``eval.selection_formations``: the success curve (training
-    formation) and the choice of ``best.pt`` (the score, averaged over all of them) come from
-    here."""
+def validate(actors: dict, env_config: EnvConfig, cfg: DictConfig) -> dict:
+    """Deterministic policy with the actor weights ``actors`` (``{group: state_dict}``) over the
+    validation layouts (never the evaluation bank), on the training formation and on
+    ``eval.selection_formations``: the success curve (training formation) and the choice of
+    ``best.pt`` (the score, averaged over all of them) come from here."""
     from formation.evaluate import evaluate
 
-    # the same weights, rebuilt for each other formation's size
-    weights = {
-        "actors": {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)},
-        "network": OmegaConf.to_container(cfg.network),
-    }
+    # the same weights, rebuilt for each formation's size
+    weights = {"actors": actors, "network": OmegaConf.to_container(cfg.network)}
     scores, results = [], {}
     # Rebuilding networks draws initial weights: fork the RNG, so that the training's random
     # stream is the same with or without selection formations.
     with torch.random.fork_rng(devices=[]):
-        for i, name in enumerate([cfg.env.formation, *cfg.eval.selection_formations]):
+        for name in [cfg.env.formation, *cfg.eval.selection_formations]:
             result = evaluate(
-                policy if i == 0 else weights,
+                weights,
                 name,
                 config=env_config,
                 num_layouts=cfg.eval.num_layouts_during_training,
@@ -196,7 +200,6 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         )
         for g in GROUPS
     }
-    policy = TensorDictSequential(*(actors[g] for g in GROUPS))
     explore = TensorDictSequential(*(TensorDictSequential(actors[g], noise[g]) for g in GROUPS))
     with torch.no_grad():  # materialise every network once on a real TensorDict
         explore(env.reset())
@@ -237,6 +240,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
+    snapshots = []  # actor weights at the last eval.average_validations validations, oldest first
     if cfg.checkpoint.resume:
         ckpt = load_checkpoint(cfg.checkpoint.resume)
         for g in GROUPS:
@@ -247,8 +251,16 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
         train_time = ckpt["counters"]["train_time_s"]
         history, evals = ckpt["history"], ckpt["evals"]
+        snapshots = ckpt.get("snapshots", [])[-cfg.eval.average_validations :]
         torch.set_rng_state(ckpt["rng"]["torch"])
         base_env._gen.set_state(ckpt["rng"]["env"])
+
+    def deployed() -> dict:
+        """The actor weights a checkpoint deploys: with eval.average_validations > 1, the mean
+        of the last validations' snapshots, else the current weights."""
+        if cfg.eval.average_validations > 1 and snapshots:
+            return average_weights(snapshots)
+        return {g: actors[g].state_dict() for g in GROUPS}
 
     def checkpoint(path: Path) -> Path:
         return save_atomic(
@@ -258,7 +270,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 "formation": base_env.formation.to_dict(),
                 "env_config": base_env.config.to_dict(),
                 "network": OmegaConf.to_container(cfg.network),
-                "actors": {g: actors[g].state_dict() for g in GROUPS},
+                "actors": deployed(),
+                "snapshots": snapshots,
                 "losses": {g: losses[g].state_dict() for g in GROUPS},
                 "optimizers": {
                     g: {k: o.state_dict() for k, o in optims[g].items()} for g in GROUPS
@@ -348,7 +361,12 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
-                result = validate(policy, base_env.config, cfg)
+                snapshot = {
+                    g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
+                    for g in GROUPS
+                }
+                snapshots = [*snapshots, snapshot][-cfg.eval.average_validations :]
+                result = validate(deployed(), base_env.config, cfg)
                 evals.append({"frames": frames, "time_s": train_time, **result})
                 row["eval/success"] = result["success"]
                 row["eval/settled_error"] = result["settled_error"]

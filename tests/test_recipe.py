@@ -55,6 +55,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "eval.formations=[paper-3,paper-5]",
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
         "eval.keep_validated=true",
+        "eval.average_validations=2",
     )
     for name in (
         "checkpoint.pt",
@@ -83,6 +84,20 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     assert sorted(p.name for p in (out / "validated").iterdir()) == ["160.pt", "80.pt"]
     kept = torch.load(out / "validated" / "80.pt", weights_only=True)
     assert kept["counters"]["frames"] == 80
+    # eval.average_validations=2: a checkpoint deploys the mean of the last two validations'
+    # weights, and keeps those snapshots for a resume
+    last = torch.load(out / "validated" / "160.pt", weights_only=True)
+    assert len(kept["snapshots"]) == 1 and len(last["snapshots"]) == 2
+    assert last["snapshots"][0]["followers"].keys() == kept["actors"]["followers"].keys()
+    for k, v in last["actors"]["followers"].items():
+        first, second = (s["followers"][k] for s in last["snapshots"])
+        torch.testing.assert_close(v, (first + second) / 2)
+        torch.testing.assert_close(first, kept["actors"]["followers"][k])
+    live = last["losses"]["followers"]
+    assert any(
+        not torch.equal(v, live[f"actor_network_params.{k}"])
+        for k, v in last["actors"]["followers"].items()
+    )
     results = json.loads((out / "results.json").read_text())
     assert {(r["policy"], r["formation"]) for r in results} == {
         ("ddpg", "paper-3"),
@@ -106,6 +121,9 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     assert again["counters"]["frames"] == 240
     assert again["counters"]["iteration"] == ckpt["counters"]["iteration"] + 2
     assert len(again["history"]) == len(ckpt["history"]) + 2
+    # the snapshots to average travel with the run (here the last one, average_validations=1)
+    for k, v in again["snapshots"][0]["followers"].items():
+        assert torch.equal(v, ckpt["snapshots"][-1]["followers"][k])
     # the resumed run changed the weights
     w0 = ckpt["actors"]["followers"]
     w1 = again["actors"]["followers"]
@@ -147,10 +165,15 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("+env.overrides.max_step=10", "unknown EnvConfig key(s) ['max_step']"),
         ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
         ("eval.selection_formations=[paper-9]", "model selection must use other formations"),
+        ("eval.average_validations=0", "eval.average_validations must be > 0"),
+        (
+            "eval.average_validations=4 eval.interval_frames=0",
+            "it needs eval.interval_frames > 0",
+        ),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
-    proc = run(override, f"output_dir={tmp_path / 'x'}", check=False)
+    proc = run(*override.split(), f"output_dir={tmp_path / 'x'}", check=False)
     assert proc.returncode != 0
     assert message in proc.stdout + proc.stderr
     assert not (tmp_path / "x" / "checkpoint.pt").exists()

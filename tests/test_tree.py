@@ -1,10 +1,12 @@
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
 from formation import LEFT, RIGHT, Follower, Formation, FormationError
+from formation.tree import PRESETS
 
 
 def test_paper9_worked_check():
@@ -168,3 +170,19 @@ def test_half_width_and_radius_of_paper_9():
     f = Formation.preset("paper-9")
     assert math.isclose(f.half_width(), 42.43, abs_tol=1e-2)  # F3 / F6, 3 x 20 / sqrt 2
     assert math.isclose(f.radius(), math.hypot(42.43, 42.43), abs_tol=1e-2)
+
+
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).resolve().parents[1] / "recipes" / "formations").glob("*.yaml"))
+)
+def test_shipped_formation_files_are_none_of_the_presets(path):
+    """The recipe trains and selects on these files; the presets are what it evaluates on."""
+    shipped = Formation.from_file(path)
+    slots = shipped.nominal_offsets()
+    for name in PRESETS:
+        preset = Formation.preset(name)
+        if preset.num_vehicles == shipped.num_vehicles:
+            same = torch.allclose(
+                preset.nominal_offsets().sort(dim=0).values, slots.sort(dim=0).values, atol=0.5
+            )
+            assert not same, f"{path.name} has the slots of {name}"

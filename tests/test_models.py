@@ -1,0 +1,45 @@
+"""formation.models: weight averaging of actor snapshots."""
+
+import pytest
+import torch
+
+from formation import Formation, FormationEnv
+from formation.models import GROUPS, average_weights, load_policy, make_policy
+
+
+def _snapshot(policy) -> dict:
+    actors = zip(GROUPS, policy, strict=True)
+    return {g: {k: v.clone() for k, v in a.state_dict().items()} for g, a in actors}
+
+
+def test_average_weights_is_the_elementwise_mean_and_drives_any_formation_size():
+    env = FormationEnv(Formation.preset("paper-3"), num_envs=2, seed=0)
+    snaps = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        policy = make_policy(env)
+        policy(env.reset())  # materialise the lazy layers
+        snaps.append(_snapshot(policy))
+    mean = average_weights(snaps)
+    key = "module.0.module.params.0.weight"
+    for g in GROUPS:
+        expected = (snaps[0][g][key] + snaps[1][g][key] + snaps[2][g][key]) / 3
+        torch.testing.assert_close(mean[g][key], expected)
+        assert not torch.equal(mean[g][key], snaps[2][g][key])
+    assert average_weights(snaps[-1:])[GROUPS[1]][key].equal(snaps[-1][GROUPS[1]][key])
+    # the averaged followers load into a formation of another size
+    big = FormationEnv(Formation.preset("paper-9"), num_envs=2, seed=0)
+    out = load_policy({"actors": mean, "network": {}}, big)(big.reset())
+    assert out["followers", "action"].shape == (2, 8, 2)
+
+
+def test_average_weights_refuses_mismatched_snapshots():
+    with pytest.raises(ValueError, match="at least one snapshot"):
+        average_weights([])
+    a = {"leader": {"w": torch.zeros(2)}, "followers": {"w": torch.zeros(2)}}
+    b = {"leader": {"w": torch.ones(2)}}
+    with pytest.raises(ValueError, match="different networks"):
+        average_weights([a, b])
+    c = {"leader": {"w": torch.ones(2)}, "followers": {"v": torch.ones(2)}}
+    with pytest.raises(ValueError, match="different networks"):
+        average_weights([a, c])
