@@ -77,7 +77,7 @@ class EvalSection:
     selection_error_weight: float = MISSING
     selection_formations: list[str] = MISSING
     keep_validated: bool = MISSING
-    average_validations: int = MISSING
+    average_fraction: float = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

@@ -145,6 +145,14 @@ def write_report(
         "training).",
         "",
     ]
+    averaged = [snap["frames"] for snap in ckpt.get("snapshots", [])]
+    if ckpt.get("config", {}).get("eval", {}).get("average_fraction", 0) > 0 and averaged:
+        lines += [
+            f"Its policy is the mean of the actor weights of {len(averaged)} "
+            f"validation{'s' if len(averaged) > 1 else ''} "
+            f"({averaged[0]} to {averaged[-1]} frames; `eval.average_fraction`).",
+            "",
+        ]
     timing_file = out / "timing.json"
     if timing_file.exists():
         timing = json.loads(timing_file.read_text())

@@ -64,15 +64,13 @@ def check_config(cfg: DictConfig) -> None:
         "buffer.memory_size": cfg.buffer.memory_size,
         "buffer.batch_size": cfg.buffer.batch_size,
         "optim.updates_per_batch": cfg.optim.updates_per_batch,
-        "eval.average_validations": cfg.eval.average_validations,
     }
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
-    if cfg.eval.average_validations > 1 and not cfg.eval.interval_frames:
+    if not 0.0 <= cfg.eval.average_fraction <= 1.0:
         raise ValueError(
-            "eval.average_validations > 1 averages the weights of validations: "
-            "it needs eval.interval_frames > 0"
+            f"eval.average_fraction must lie in [0, 1], got {cfg.eval.average_fraction}"
         )
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
@@ -240,7 +238,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
-    snapshots = []  # actor weights at the last eval.average_validations validations, oldest first
+    # {"frames", "actors"} of the validations in the last eval.average_fraction of the frames
+    snapshots = []
     if cfg.checkpoint.resume:
         ckpt = load_checkpoint(cfg.checkpoint.resume)
         for g in GROUPS:
@@ -251,15 +250,15 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
         train_time = ckpt["counters"]["train_time_s"]
         history, evals = ckpt["history"], ckpt["evals"]
-        snapshots = ckpt.get("snapshots", [])[-cfg.eval.average_validations :]
+        snapshots = ckpt.get("snapshots", [])
         torch.set_rng_state(ckpt["rng"]["torch"])
         base_env._gen.set_state(ckpt["rng"]["env"])
 
     def deployed() -> dict:
-        """The actor weights a checkpoint deploys: with eval.average_validations > 1, the mean
-        of the last validations' snapshots, else the current weights."""
-        if cfg.eval.average_validations > 1 and snapshots:
-            return average_weights(snapshots)
+        """The actor weights a checkpoint deploys: with eval.average_fraction > 0, the mean of
+        the snapshots kept at the last validation, else the current weights."""
+        if cfg.eval.average_fraction > 0 and snapshots:
+            return average_weights([s["actors"] for s in snapshots])
         return {g: actors[g].state_dict() for g in GROUPS}
 
     def checkpoint(path: Path) -> Path:
@@ -361,11 +360,16 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
-                snapshot = {
+                weights = {
                     g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
                     for g in GROUPS
                 }
-                snapshots = [*snapshots, snapshot][-cfg.eval.average_validations :]
+                oldest = (1.0 - cfg.eval.average_fraction) * frames
+                snapshots = [
+                    s
+                    for s in [*snapshots, {"frames": frames, "actors": weights}]
+                    if s["frames"] >= oldest
+                ]
                 result = validate(deployed(), base_env.config, cfg)
                 evals.append({"frames": frames, "time_s": train_time, **result})
                 row["eval/success"] = result["success"]

@@ -59,11 +59,11 @@ train:
 eval:
   interval_frames: 64000     # validate the deterministic policy every this many env steps (0: never)
   num_layouts_during_training: 50   # validation layouts (disjoint from the bank) for those checks
-  use_best: true             # report best.pt (best validation score) instead of the last weights
+  use_best: false            # report best.pt (best validation score) instead of the last (averaged) weights
   selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
   selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): best.pt by the mean score
   keep_validated: false      # also keep each validated policy as <run>/validated/<frames>.pt
-  average_validations: 1     # validate, save and report the mean actor weights of the last k validations (1: current)
+  average_fraction: 0.65     # policy = mean actor weights of the validations in the last 65 % of the frames (0: current)
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
   compare_classical: true    # add the classical controller's rows to the report

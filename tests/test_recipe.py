@@ -55,7 +55,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "eval.formations=[paper-3,paper-5]",
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
         "eval.keep_validated=true",
-        "eval.average_validations=2",
+        "eval.average_fraction=1.0",
     )
     for name in (
         "checkpoint.pt",
@@ -84,15 +84,20 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     assert sorted(p.name for p in (out / "validated").iterdir()) == ["160.pt", "80.pt"]
     kept = torch.load(out / "validated" / "80.pt", weights_only=True)
     assert kept["counters"]["frames"] == 80
-    # eval.average_validations=2: a checkpoint deploys the mean of the last two validations'
-    # weights, and keeps those snapshots for a resume
+    # eval.average_fraction=1.0: a checkpoint deploys the mean of the weights of every
+    # validation so far, and keeps those snapshots for a resume
     last = torch.load(out / "validated" / "160.pt", weights_only=True)
-    assert len(kept["snapshots"]) == 1 and len(last["snapshots"]) == 2
-    assert last["snapshots"][0]["followers"].keys() == kept["actors"]["followers"].keys()
+    assert [s["frames"] for s in kept["snapshots"]] == [80]
+    assert [s["frames"] for s in last["snapshots"]] == [80, 160]
     for k, v in last["actors"]["followers"].items():
-        first, second = (s["followers"][k] for s in last["snapshots"])
+        first, second = (s["actors"]["followers"][k] for s in last["snapshots"])
         torch.testing.assert_close(v, (first + second) / 2)
         torch.testing.assert_close(first, kept["actors"]["followers"][k])
+    best = [s["frames"] for s in torch.load(out / "best.pt", weights_only=True)["snapshots"]]
+    assert (
+        f"({best[0]} to {best[-1]} frames; `eval.average_fraction`)"
+        in (out / "report.md").read_text()
+    )
     live = last["losses"]["followers"]
     assert any(
         not torch.equal(v, live[f"actor_network_params.{k}"])
@@ -113,7 +118,8 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         f"output_dir={resumed}",
         "collector.total_frames=240",
         f"checkpoint.resume={out / 'checkpoint.pt'}",
-        "eval.interval_frames=0",
+        "eval.interval_frames=80",
+        "eval.average_fraction=0.5",
         "eval.render=false",
         "eval.compare_classical=false",
     )
@@ -121,9 +127,11 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     assert again["counters"]["frames"] == 240
     assert again["counters"]["iteration"] == ckpt["counters"]["iteration"] + 2
     assert len(again["history"]) == len(ckpt["history"]) + 2
-    # the snapshots to average travel with the run (here the last one, average_validations=1)
-    for k, v in again["snapshots"][0]["followers"].items():
-        assert torch.equal(v, ckpt["snapshots"][-1]["followers"][k])
+    # the snapshots travel with the run; at 240 frames, average_fraction=0.5 keeps those taken
+    # at 120 frames or later: the 160-frame one of the first run and the new one
+    assert [s["frames"] for s in again["snapshots"]] == [160, 240]
+    for k, v in again["snapshots"][0]["actors"]["followers"].items():
+        assert torch.equal(v, ckpt["snapshots"][1]["actors"]["followers"][k])
     # the resumed run changed the weights
     w0 = ckpt["actors"]["followers"]
     w1 = again["actors"]["followers"]
@@ -165,15 +173,11 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("+env.overrides.max_step=10", "unknown EnvConfig key(s) ['max_step']"),
         ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
         ("eval.selection_formations=[paper-9]", "model selection must use other formations"),
-        ("eval.average_validations=0", "eval.average_validations must be > 0"),
-        (
-            "eval.average_validations=4 eval.interval_frames=0",
-            "it needs eval.interval_frames > 0",
-        ),
+        ("eval.average_fraction=1.5", "eval.average_fraction must lie in [0, 1]"),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
-    proc = run(*override.split(), f"output_dir={tmp_path / 'x'}", check=False)
+    proc = run(override, f"output_dir={tmp_path / 'x'}", check=False)
     assert proc.returncode != 0
     assert message in proc.stdout + proc.stderr
     assert not (tmp_path / "x" / "checkpoint.pt").exists()
