@@ -145,15 +145,16 @@ def _formation_label(formation) -> str:
 
 
 def _checkpoint_env_config(spec) -> EnvConfig | None:
-    """The env config stored in a checkpoint (optional key ``"env_config"``), if any."""
-    if not isinstance(spec, str | Path) or str(spec) == "classical":
-        return None
-    path = Path(spec)
-    if not path.is_file():
-        return None
-    from formation.models import load_checkpoint
+    """The env config stored in a checkpoint, a path or one already loaded (optional key
+    ``"env_config"``), if any."""
+    if isinstance(spec, Mapping):
+        stored = spec.get("env_config")
+    elif isinstance(spec, str | Path) and str(spec) != "classical" and Path(spec).is_file():
+        from formation.models import load_checkpoint
 
-    stored = load_checkpoint(path).get("env_config")
+        stored = load_checkpoint(spec).get("env_config")
+    else:
+        return None
     return EnvConfig.from_dict(stored) if isinstance(stored, Mapping) else None
 
 
@@ -265,9 +266,9 @@ def evaluate(
             under deterministic exploration and ``torch.no_grad()``.
         formation: a :class:`~formation.tree.Formation`, a preset name or a formation file.
         config: the env's :class:`~formation.config.EnvConfig` (or a mapping of its fields);
-            default: a checkpoint's stored ``"env_config"`` when ``policy`` is a checkpoint path
-            that has one, else SPEC.md's values. Its training-only formation randomisation is
-            turned off (:meth:`~formation.config.EnvConfig.evaluation`).
+            default: a checkpoint's stored ``"env_config"`` when ``policy`` is a checkpoint (a
+            path or a loaded mapping) that has one, else SPEC.md's values. Its training-only
+            formation randomisation is turned off (:meth:`~formation.config.EnvConfig.evaluation`).
         num_layouts: number of bank layouts (one env each), default the whole bank
             (``config.eval_bank_size``); more than the bank wraps around.
         bank_offset: first bank layout.

@@ -145,8 +145,8 @@ def write_report(
         "training).",
         "",
     ]
-    averaged = [snap["frames"] for snap in ckpt.get("snapshots", [])]
-    if ckpt.get("config", {}).get("eval", {}).get("average_fraction", 0) > 0 and averaged:
+    averaged = [snap["frames"] for snap in ckpt.get("snapshots", [])]  # eval.average_fraction
+    if averaged:
         lines += [
             f"Its policy is the mean of the actor weights of {len(averaged)} "
             f"validation{'s' if len(averaged) > 1 else ''} "

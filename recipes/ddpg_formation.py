@@ -238,8 +238,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
-    # {"frames", "actors"} of the validations in the last eval.average_fraction of the frames
-    snapshots = []
+    # eval.average_fraction > 0: {"frames", "actors"} of the validations in the last share of
+    # the frames, and their mean, the policy every checkpoint deploys (None: current weights)
+    snapshots, averaged = [], None
     if cfg.checkpoint.resume:
         ckpt = load_checkpoint(cfg.checkpoint.resume)
         for g in GROUPS:
@@ -250,16 +251,15 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
         train_time = ckpt["counters"]["train_time_s"]
         history, evals = ckpt["history"], ckpt["evals"]
-        snapshots = ckpt.get("snapshots", [])
+        if cfg.eval.average_fraction > 0 and ckpt.get("snapshots"):
+            snapshots = ckpt["snapshots"]
+            averaged = average_weights([s["actors"] for s in snapshots])
         torch.set_rng_state(ckpt["rng"]["torch"])
         base_env._gen.set_state(ckpt["rng"]["env"])
 
     def deployed() -> dict:
-        """The actor weights a checkpoint deploys: with eval.average_fraction > 0, the mean of
-        the snapshots kept at the last validation, else the current weights."""
-        if cfg.eval.average_fraction > 0 and snapshots:
-            return average_weights([s["actors"] for s in snapshots])
-        return {g: actors[g].state_dict() for g in GROUPS}
+        """The actor weights that checkpoints deploy and validations measure."""
+        return averaged or {g: actors[g].state_dict() for g in GROUPS}
 
     def checkpoint(path: Path) -> Path:
         return save_atomic(
@@ -360,16 +360,18 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
-                weights = {
-                    g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
-                    for g in GROUPS
-                }
-                oldest = (1.0 - cfg.eval.average_fraction) * frames
-                snapshots = [
-                    s
-                    for s in [*snapshots, {"frames": frames, "actors": weights}]
-                    if s["frames"] >= oldest
-                ]
+                if cfg.eval.average_fraction > 0:
+                    weights = {
+                        g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
+                        for g in GROUPS
+                    }
+                    oldest = (1.0 - cfg.eval.average_fraction) * frames
+                    snapshots = [
+                        s
+                        for s in [*snapshots, {"frames": frames, "actors": weights}]
+                        if s["frames"] >= oldest
+                    ]
+                    averaged = average_weights([s["actors"] for s in snapshots])
                 result = validate(deployed(), base_env.config, cfg)
                 evals.append({"frames": frames, "time_s": train_time, **result})
                 row["eval/success"] = result["success"]

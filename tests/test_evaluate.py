@@ -318,3 +318,16 @@ def test_cli_leader_policy(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*args, "--leader-policy", "classical", "--render", str(tmp_path)])
     assert "--leader-policy" in capsys.readouterr().err
+
+
+def test_a_loaded_checkpoint_is_evaluated_in_its_own_physics(tmp_path):
+    from formation.models import load_checkpoint
+
+    path = _save_checkpoint(tmp_path / "tiny.pt")
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["env_config"] = EnvConfig(max_steps=20, leader_turn_speed_fraction=1.0).to_dict()
+    torch.save(ckpt, path)
+    by_path = evaluate(str(path), "paper-5", num_layouts=2)
+    loaded = evaluate(load_checkpoint(path), "paper-5", num_layouts=2, policy_name="tiny")
+    assert by_path["max_steps"] == loaded["max_steps"] == 20
+    assert loaded == by_path
