@@ -220,19 +220,18 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 loss.actor_network_params.flatten_keys().values(),
                 lr=cfg.optim.actor_lr,
                 weight_decay=cfg.optim.weight_decay,
-                fused=True,
             ),
             "loss_value": torch.optim.Adam(
                 loss.value_network_params.flatten_keys().values(),
                 lr=cfg.optim.critic_lr,
                 weight_decay=cfg.optim.weight_decay,
-                fused=True,
             ),
         }
     buffers = {
         g: TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer.memory_size, device=cfg.device),
-            sampler=RandomSampler(),  # with replacement; batch size given at each draw
+            sampler=RandomSampler(),
+            batch_size=cfg.buffer.batch_size,
         )
         for g in GROUPS
     }
@@ -339,21 +338,16 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 buffers[g].extend(group_batch(batch, g))
                 if frames < cfg.collector.init_random_frames:
                     continue
-                # All the iteration's batches in one draw (i.i.d. with replacement, as one
-                # draw per update would be): one sampler call instead of updates_per_batch.
-                samples = buffers[g].sample(cfg.buffer.batch_size * cfg.optim.updates_per_batch)
-                for sample in samples.split(cfg.buffer.batch_size):
-                    values = losses[g](sample)
-                    # The actor loss sees detached critic weights and the critic loss the
-                    # target actor, so one backward of the sum gives each loss's own gradients.
-                    (values["loss_actor"] + values["loss_value"]).backward()
-                    for opt in optims[g].values():
+                for _ in range(cfg.optim.updates_per_batch):
+                    values = losses[g](buffers[g].sample())
+                    for name, opt in optims[g].items():
+                        values[name].backward()
                         if cfg.optim.max_grad_norm > 0:
                             torch.nn.utils.clip_grad_norm_(
-                                opt.param_groups[0]["params"], cfg.optim.max_grad_norm, foreach=True
+                                opt.param_groups[0]["params"], cfg.optim.max_grad_norm
                             )
                         opt.step()
-                        opt.zero_grad(set_to_none=True)
+                        opt.zero_grad()
                     updaters[g].step()
                 row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
                 row[f"loss/{g}/value"] = float(values["loss_value"].detach())
