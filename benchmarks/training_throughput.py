@@ -2,6 +2,7 @@
 
     python benchmarks/training_throughput.py                    # 64,000 frames, paper-3
     python benchmarks/training_throughput.py --frames 128000 --formation paper-9 --threads 1
+    python benchmarks/training_throughput.py network.num_cells=256   # any recipe override
 
 Runs ``recipes/ddpg_formation.py`` with its defaults except a shorter run, no evaluation, no
 report and no logger, and prints the run's ``timing.json``: training wall clock (collection and
@@ -29,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--formation", default="paper-3")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "overrides", nargs="*", help="further recipe overrides, e.g. network.num_cells=256"
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [
@@ -46,10 +50,13 @@ def main(argv: list[str] | None = None) -> int:
             "logger.backend=none",
             "logger.progress_bar=false",
             "train.time_budget_s=0",
+            *args.overrides,
         ]
         subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         timing = json.loads((Path(tmp) / "timing.json").read_text())
-    timing.update(frames=args.frames, formation=args.formation, threads=args.threads)
+    timing.update(
+        frames=args.frames, formation=args.formation, threads=args.threads, overrides=args.overrides
+    )
     print(json.dumps(timing, indent=2))
     return 0
 
