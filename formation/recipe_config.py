@@ -48,6 +48,7 @@ class OptimSection:
 class LossSection:
     gamma: float = MISSING
     tau: float = MISSING
+    preactivation_weight: float = MISSING
 
 
 @dataclass

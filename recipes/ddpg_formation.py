@@ -39,6 +39,7 @@ from formation.models import (
     load_checkpoint,
     make_actor,
     make_critic,
+    mean_square_preactivation,
 )
 from formation.recipe_config import register_schema
 from formation.tree import as_formation
@@ -74,6 +75,10 @@ def check_config(cfg: DictConfig) -> None:
         )
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
+    if cfg.loss.preactivation_weight < 0:
+        raise ValueError(
+            f"loss.preactivation_weight must be >= 0, got {cfg.loss.preactivation_weight}"
+        )
     EnvConfig().replace(**OmegaConf.to_container(cfg.env.overrides))  # names a mistyped key
     training = as_formation(cfg.env.formation)
     evaluated = [as_formation(name) for name in cfg.eval.formations]
@@ -339,7 +344,13 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 if frames < cfg.collector.init_random_frames:
                     continue
                 for _ in range(cfg.optim.updates_per_batch):
-                    values = losses[g](buffers[g].sample())
+                    sample = buffers[g].sample()
+                    values = losses[g](sample)
+                    if cfg.loss.preactivation_weight > 0:  # the actor shares the loss's weights
+                        penalty = mean_square_preactivation(actors[g], sample, g)
+                        values["loss_actor"] = (
+                            values["loss_actor"] + cfg.loss.preactivation_weight * penalty
+                        )
                     for name, opt in optims[g].items():
                         values[name].backward()
                         if cfg.optim.max_grad_norm > 0:

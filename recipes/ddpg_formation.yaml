@@ -42,6 +42,7 @@ optim:
 loss:
   gamma: 0.95                # discount, TD(0) [paper]
   tau: 0.005                 # soft target update [paper]
+  preactivation_weight: 0.0  # actor loss + this * mean(pre-tanh action^2): keeps the leader's turn off the tanh's flat end (docs/training.md)
 
 network:
   num_cells: 256             # hidden units per layer, actors and critics
