@@ -120,8 +120,8 @@ def mean_square_preactivation(actor: TensorDictSequential, td, group: str) -> to
     Returns:
         A scalar, differentiable with respect to the actor's parameters.
     """
-    observation = td.select((group, "observation")).clone(recurse=False)
-    return actor[0](observation)[group, "param"].square().mean()
+    # select builds new containers, so the actor's output is not written into td
+    return actor[0](td.select((group, "observation")))[group, "param"].square().mean()
 
 
 def average_weights(
