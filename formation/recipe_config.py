@@ -45,10 +45,16 @@ class OptimSection:
 
 
 @dataclass
+class GroupWeights:
+    leader: float = MISSING
+    followers: float = MISSING
+
+
+@dataclass
 class LossSection:
     gamma: float = MISSING
     tau: float = MISSING
-    preactivation_weight: float = MISSING
+    preactivation_weight: GroupWeights = field(default_factory=GroupWeights)
 
 
 @dataclass

@@ -75,10 +75,12 @@ def check_config(cfg: DictConfig) -> None:
         )
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
-    if cfg.loss.preactivation_weight < 0:
-        raise ValueError(
-            f"loss.preactivation_weight must be >= 0, got {cfg.loss.preactivation_weight}"
-        )
+    for g in GROUPS:
+        if cfg.loss.preactivation_weight[g] < 0:
+            raise ValueError(
+                f"loss.preactivation_weight.{g} must be >= 0, "
+                f"got {cfg.loss.preactivation_weight[g]}"
+            )
     EnvConfig().replace(**OmegaConf.to_container(cfg.env.overrides))  # names a mistyped key
     training = as_formation(cfg.env.formation)
     evaluated = [as_formation(name) for name in cfg.eval.formations]
@@ -232,6 +234,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 weight_decay=cfg.optim.weight_decay,
             ),
         }
+    penalty_weight = {g: float(cfg.loss.preactivation_weight[g]) for g in GROUPS}
     buffers = {
         g: TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer.memory_size, device=cfg.device),
@@ -346,11 +349,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 for _ in range(cfg.optim.updates_per_batch):
                     sample = buffers[g].sample()
                     values = losses[g](sample)
-                    if cfg.loss.preactivation_weight > 0:  # the actor shares the loss's weights
+                    if penalty_weight[g] > 0:  # the actor shares the loss's weights
                         penalty = mean_square_preactivation(actors[g], sample, g)
-                        values["loss_actor"] = (
-                            values["loss_actor"] + cfg.loss.preactivation_weight * penalty
-                        )
+                        values["loss_actor"] = values["loss_actor"] + penalty_weight[g] * penalty
                     for name, opt in optims[g].items():
                         values[name].backward()
                         if cfg.optim.max_grad_norm > 0:

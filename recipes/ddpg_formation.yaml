@@ -42,7 +42,9 @@ optim:
 loss:
   gamma: 0.95                # discount, TD(0) [paper]
   tau: 0.005                 # soft target update [paper]
-  preactivation_weight: 0.0  # actor loss + this * mean(pre-tanh action^2): keeps the leader's turn off the tanh's flat end (docs/training.md)
+  preactivation_weight:      # per group: actor loss + this * mean(pre-tanh action^2) (docs/training.md)
+    leader: 0.001            # keeps the leader's turn off the tanh's flat end (seed 2 trains)
+    followers: 0.001         # the followers' actor
 
 network:
   num_cells: 256             # hidden units per layer, actors and critics

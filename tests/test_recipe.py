@@ -56,7 +56,8 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
         "eval.keep_validated=true",
         "eval.average_fraction=1.0",
-        "loss.preactivation_weight=0.01",
+        "loss.preactivation_weight.leader=0.01",
+        "loss.preactivation_weight.followers=0",  # the path without the penalty
     )
     for name in (
         "checkpoint.pt",
@@ -175,7 +176,11 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
         ("eval.selection_formations=[paper-9]", "model selection must use other formations"),
         ("eval.average_fraction=1.5", "eval.average_fraction must lie in [0, 1]"),
-        ("loss.preactivation_weight=-0.1", "loss.preactivation_weight must be >= 0"),
+        (
+            "loss.preactivation_weight.followers=-0.1",
+            "loss.preactivation_weight.followers must be >= 0",
+        ),
+        ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
