@@ -26,6 +26,7 @@ __all__ = [
     "load_policy",
     "load_checkpoint",
     "average_weights",
+    "averaging_window_start",
     "mean_square_preactivation",
     "GROUPS",
 ]
@@ -109,8 +110,8 @@ def mean_square_preactivation(actor: TensorDictSequential, td, group: str) -> to
 
     A deterministic actor whose pre-tanh output grows large gets almost no gradient through its
     tanh: its action stays at the end of the range whatever the critic says. Added to the actor
-    loss with a small weight (the recipe's ``loss.preactivation_weight``), this keeps the output
-    off the tanh's flat ends.
+    loss with a small weight (the recipe's ``loss.preactivation_weight.<group>``), this keeps the
+    output off the tanh's flat ends.
 
     Args:
         actor: a :func:`make_actor` actor (its first module is the MLP).
@@ -157,6 +158,26 @@ def average_weights(
             for key, value in state.items()
         }
     return out
+
+
+def averaging_window_start(frames: int, total_frames: int, fraction: float) -> float:
+    """The frame count from which validated snapshots enter the weight average.
+
+    The window is the last ``fraction`` of the planned training, ``total_frames`` env steps;
+    until a run reaches it (or if a time budget stops it before), the start is ``frames``
+    itself, so the average is the latest snapshot alone. A run stopped early thus never averages
+    in the snapshots of its first frames, taken before the followers hold their slots.
+
+    Args:
+        frames: env steps collected so far, at the validation that takes the newest snapshot.
+        total_frames: env steps the run is set to collect (the recipe's
+            ``collector.total_frames``).
+        fraction: share of ``total_frames`` averaged, in [0, 1] (``eval.average_fraction``).
+
+    Returns:
+        Snapshots taken at this many frames or later are averaged.
+    """
+    return min(float(frames), (1.0 - fraction) * total_frames)
 
 
 CHECKPOINT_FORMAT = "formation-ddpg/2"

@@ -146,11 +146,17 @@ def write_report(
         "",
     ]
     averaged = [snap["frames"] for snap in ckpt.get("snapshots", [])]  # eval.average_fraction
-    if averaged:
+    if len(averaged) > 1:
         lines += [
-            f"Its policy is the mean of the actor weights of {len(averaged)} "
-            f"validation{'s' if len(averaged) > 1 else ''} "
+            f"Its policy is the mean of the actor weights of {len(averaged)} validations "
             f"({averaged[0]} to {averaged[-1]} frames; `eval.average_fraction`).",
+            "",
+        ]
+    elif averaged:
+        lines += [
+            f"Its policy is the actor weights of the validation at {averaged[0]} frames, the "
+            "only one in the averaging window (`eval.average_fraction`, a share of "
+            "`collector.total_frames`).",
             "",
         ]
     timing_file = out / "timing.json"

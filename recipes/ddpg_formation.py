@@ -36,6 +36,7 @@ from formation.models import (
     GROUPS,
     NetworkConfig,
     average_weights,
+    averaging_window_start,
     load_checkpoint,
     make_actor,
     make_critic,
@@ -247,7 +248,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
     # eval.average_fraction > 0: {"frames", "actors"} of the validations in the last share of
-    # the frames, and their mean, the policy every checkpoint deploys (None: current weights)
+    # collector.total_frames (the latest alone before that, averaging_window_start), and their
+    # mean, the policy every checkpoint deploys (None: current weights)
     snapshots, averaged = [], None
     if cfg.checkpoint.resume:
         ckpt = load_checkpoint(cfg.checkpoint.resume)
@@ -377,7 +379,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                         g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
                         for g in GROUPS
                     }
-                    oldest = (1.0 - cfg.eval.average_fraction) * frames
+                    oldest = averaging_window_start(
+                        frames, cfg.collector.total_frames, cfg.eval.average_fraction
+                    )
                     snapshots = [
                         s
                         for s in [*snapshots, {"frames": frames, "actors": weights}]

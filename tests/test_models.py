@@ -8,6 +8,7 @@ from formation.models import (
     GROUPS,
     NetworkConfig,
     average_weights,
+    averaging_window_start,
     load_policy,
     make_actor,
     make_policy,
@@ -63,3 +64,12 @@ def test_mean_square_preactivation_is_the_pre_tanh_output_and_trains_the_actor()
     assert ("leader", "param") not in td.keys(True)  # the batch is not written to
     value.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+
+
+def test_averaging_window_is_a_share_of_the_planned_frames():
+    # full length: the last 65 % of 1,088,000 frames, the same window at every validation
+    assert averaging_window_start(704_000, 1_088_000, 0.65) == pytest.approx(380_800)
+    assert averaging_window_start(1_088_000, 1_088_000, 0.65) == pytest.approx(380_800)
+    # a run stopped before the window (a time budget): the latest snapshot alone
+    assert averaging_window_start(320_000, 1_088_000, 0.65) == 320_000
+    assert averaging_window_start(320_000, 1_088_000, 1.0) == 0
