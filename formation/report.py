@@ -21,7 +21,13 @@ from formation.models import load_checkpoint  # noqa: E402
 from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
 
-__all__ = ["write_report", "plot_learning_curves", "plot_success_curve", "first_reaching"]
+__all__ = [
+    "write_report",
+    "averaged_policy_sentence",
+    "plot_learning_curves",
+    "plot_success_curve",
+    "first_reaching",
+]
 
 
 def _series(history: Sequence[Mapping], key: str) -> tuple[list[float], list[float]]:
@@ -112,6 +118,30 @@ def plot_success_curve(evals: Sequence[Mapping], path: str | Path, level: float 
     return path
 
 
+def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
+    """The report's sentence on which weights a checkpoint deploys.
+
+    Args:
+        snapshot_frames: frame counts of the checkpoint's ``snapshots`` (``eval.average_fraction``),
+            oldest first.
+
+    Returns:
+        None without snapshots (the checkpoint deploys its current weights).
+    """
+    if len(snapshot_frames) > 1:
+        return (
+            f"Its policy is the mean of the actor weights of {len(snapshot_frames)} validations "
+            f"({snapshot_frames[0]} to {snapshot_frames[-1]} frames; `eval.average_fraction`)."
+        )
+    if snapshot_frames:
+        return (
+            f"Its policy is the actor weights of the validation at {snapshot_frames[0]} frames, "
+            "the only one in the averaging window (`eval.average_fraction`, a share of "
+            "`collector.total_frames`)."
+        )
+    return None
+
+
 def write_report(
     out: str | Path,
     checkpoint: str | Path,
@@ -145,20 +175,9 @@ def write_report(
         "training).",
         "",
     ]
-    averaged = [snap["frames"] for snap in ckpt.get("snapshots", [])]  # eval.average_fraction
-    if len(averaged) > 1:
-        lines += [
-            f"Its policy is the mean of the actor weights of {len(averaged)} validations "
-            f"({averaged[0]} to {averaged[-1]} frames; `eval.average_fraction`).",
-            "",
-        ]
-    elif averaged:
-        lines += [
-            f"Its policy is the actor weights of the validation at {averaged[0]} frames, the "
-            "only one in the averaging window (`eval.average_fraction`, a share of "
-            "`collector.total_frames`).",
-            "",
-        ]
+    policy = averaged_policy_sentence([snap["frames"] for snap in ckpt.get("snapshots", [])])
+    if policy:
+        lines += [policy, ""]
     timing_file = out / "timing.json"
     if timing_file.exists():
         timing = json.loads(timing_file.read_text())
