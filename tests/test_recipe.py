@@ -212,3 +212,15 @@ def test_same_seed_same_losses(tmp_path):
     run(*common, f"output_dir={tmp_path / 'c'}", "seed=1")
     other = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["history"]
     assert [{k: v for k, v in r.items() if k.startswith("loss/")} for r in other] != histories[0]
+    # the default pre-tanh penalty (0.001 per group) is part of each group's actor loss
+    run(
+        *common,
+        f"output_dir={tmp_path / 'd'}",
+        "loss.preactivation_weight.leader=0",
+        "loss.preactivation_weight.followers=0",
+    )
+    plain = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=True)["history"]
+    for g in ("leader", "followers"):
+        with_penalty = [r[f"loss/{g}/actor"] for r in histories[0] if f"loss/{g}/actor" in r]
+        without = [r[f"loss/{g}/actor"] for r in plain if f"loss/{g}/actor" in r]
+        assert with_penalty and with_penalty != without
