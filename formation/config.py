@@ -164,6 +164,14 @@ class EnvConfig:
     ``clamp((s - c) / this, 0, 1)``, s and c as in the clearance term, m. Steering back and
     forth costs the full weight in open space, and turning away from an obstacle costs
     nothing [ours; 0: the full weight everywhere]."""
+    follower_clearance_weight: float = 0.0
+    """Weight of the followers' clearance term, ``-w * clamp(1 - g / follower_clearance_distance,
+    0, 1)``, g the gap between the follower's disc and the nearest obstacle surface:
+    a penalty before the contact, which followers behind a leader that clears their formation
+    seldom meet [ours; 0: SPEC.md §7 as written]."""
+    follower_clearance_distance: float = 10.0
+    """m, the gap at which the followers' clearance term starts (one step at the followers'
+    top speed) [ours]."""
     formation_error_cap: float = 2.0
     heading_weight: float = 0.1
     in_slot_bonus: float = 0.1
@@ -207,6 +215,8 @@ class EnvConfig:
             (self.follower_only_obstacles >= 0, "follower_only_obstacles must be >= 0"),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
+            (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
+            (self.follower_clearance_distance > 0, "follower_clearance_distance must be > 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
             (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
             (

@@ -504,7 +504,7 @@ class FormationEnv(EnvBase):
             entered = self._entered_follower_only(old_pos, pos, offsets)
             penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         terms = self._reward_terms(
-            slot_state[2], before, after, reached, penalised, nearest_surface[:, 0], turn_change
+            slot_state[2], before, after, reached, penalised, nearest_surface, turn_change
         )
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
@@ -606,10 +606,12 @@ class FormationEnv(EnvBase):
         self, error, before, after, reached, collided, nearest_surface, turn_change
     ) -> dict[str, dict[str, torch.Tensor]]:
         """Reward terms of both groups; ``error``: ``(B, N)`` the followers' slot errors, m;
-        ``nearest_surface``: ``(B,)`` the leader's distance to the nearest obstacle surface, m;
+        ``nearest_surface``: ``(B, n)`` each vehicle's distance to the nearest obstacle surface,
+        m;
         ``turn_change``: ``(B,)`` the leader's change of turn rate / (2 leader_max_turn_rate), or
         None (the term is off)."""
         cfg = self.config
+        surface = nearest_surface[:, 0]  # the leader's
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
@@ -617,7 +619,7 @@ class FormationEnv(EnvBase):
         turn_speed = self.turn_rate[:, 0].abs() * self._radius / spare
         gate = None
         if turn_change is not None and cfg.leader_turn_change_free_distance > 0:
-            room = (nearest_surface - clearance) / cfg.leader_turn_change_free_distance
+            room = (surface - clearance) / cfg.leader_turn_change_free_distance
             gate = room.clamp(0.0, 1.0)
         lead = leader_terms(
             before,
@@ -625,13 +627,16 @@ class FormationEnv(EnvBase):
             reached,
             collided[:, 0],
             turn,
-            nearest_surface / clearance,
+            surface / clearance,
             turn_speed,
             cfg,
             turn_change,
             gate,
         )
-        follow = follower_terms(error, self._slot_distance, heading_error, collided[:, 1:], cfg)
+        gap = nearest_surface[:, 1:] - cfg.vehicle_radius if cfg.follower_clearance_weight else None
+        follow = follower_terms(
+            error, self._slot_distance, heading_error, collided[:, 1:], cfg, gap
+        )
         return {
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},
             "followers": {k: v.unsqueeze(-1) for k, v in follow.items()},

@@ -13,7 +13,7 @@ from formation.config import EnvConfig
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
 LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn", "turn_change")
-FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision")
+FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision", "clearance")
 
 
 def leader_terms(
@@ -77,6 +77,7 @@ def follower_terms(
     heading_error: torch.Tensor,
     collided: torch.Tensor,
     config: EnvConfig,
+    obstacle_gap: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Follower terms, each of ``slot_error``'s shape.
 
@@ -85,15 +86,25 @@ def follower_terms(
         distance: the slot distance d_j, m (broadcastable).
         heading_error: ``psi_P - psi``, rad.
         collided: bool, the follower's own collision.
+        obstacle_gap: the gap between the follower's disc and the nearest obstacle surface,
+            m (None: no ``clearance`` penalty).
 
     Returns:
         ``formation`` = ``-min(|e| / d, cap)``; ``heading`` = ``-w (1 - cos) / 2``; ``in_slot`` =
-        +bonus when ``|e| < in_slot_radius``; ``collision`` = -collision_penalty.
+        +bonus when ``|e| < in_slot_radius``; ``collision`` = -collision_penalty;
+        ``clearance`` = -follower_clearance_weight * clamp(1 - gap / follower_clearance_distance,
+        0, 1), room from obstacles before a contact (0 by default: not in SPEC.md §7).
     """
     dtype = slot_error.dtype
+    if obstacle_gap is None or config.follower_clearance_weight == 0:
+        clearance = torch.zeros_like(slot_error)
+    else:
+        room = 1.0 - obstacle_gap / config.follower_clearance_distance
+        clearance = -config.follower_clearance_weight * room.clamp(0.0, 1.0)
     return {
         "formation": -(slot_error / distance).clamp_max(config.formation_error_cap),
         "heading": -config.heading_weight * 0.5 * (1.0 - torch.cos(heading_error)),
         "in_slot": (slot_error < config.in_slot_radius).to(dtype) * config.in_slot_bonus,
         "collision": collided.to(dtype) * -config.collision_penalty,
+        "clearance": clearance,
     }

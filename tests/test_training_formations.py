@@ -355,3 +355,34 @@ def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
     assert float(second["followers", "reward_terms", "collision"].abs().sum()) == 0.0
     regular = _zero_step(_one_disc_env(0, on_follower))
     assert int(regular["followers", "event"][0, 0, 0]) == Event.ROUTE and bool(regular["done"])
+
+
+def test_follower_clearance_term():
+    # a disc beside follower f1's start, on the side away from f2: only f1 is within 10 m of it
+    probe = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, leader_start=(0.0, -200.0))
+    f1, f2 = probe.reset()["followers", "position"][0]
+    away = (f1 - f2) / torch.linalg.vector_norm(f1 - f2)
+    disc = (*(f1 + 9.0 * away).tolist(), 3.0)
+    cfg = dict(leader_start=(0.0, -200.0), follower_clearance_weight=0.5)
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, **cfg)
+    td = env.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    out = env.step(td)["next"]
+    fx, fy = env.position[0, 1:, 0], env.position[0, 1:, 1]
+    gap = torch.hypot(fx - disc[0], fy - disc[1]) - disc[2] - env.config.vehicle_radius
+    expected = -0.5 * (1 - gap / 10.0).clamp(0.0, 1.0)
+    assert 0 < float(gap[0]) < 10.0 < float(gap[1])  # f1 within the band, f2 beyond it
+    term = out["followers", "reward_terms", "clearance"][0, :, 0]
+    torch.testing.assert_close(term, expected.to(term.dtype), atol=1e-4, rtol=0)
+    assert float(term[0]) < 0 and float(term[1]) == 0.0
+    # off by default: the term is there, and zero
+    off = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, leader_start=(0.0, -200.0))
+    td = off.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.zeros(1, 2, 2)
+    assert off.step(td)["next", "followers", "reward_terms", "clearance"].abs().max() == 0
+    with pytest.raises(ValueError, match="follower_clearance_weight"):
+        EnvConfig(follower_clearance_weight=-1.0)
+    with pytest.raises(ValueError, match="follower_clearance_distance"):
+        EnvConfig(follower_clearance_distance=0.0)
