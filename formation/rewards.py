@@ -87,7 +87,7 @@ def follower_terms(
         heading_error: ``psi_P - psi``, rad.
         collided: bool, the follower's own collision.
         obstacle_gap: the gap between the follower's disc and the nearest obstacle surface,
-            m (None: no ``clearance`` penalty).
+            m (None, as the env passes when the term's weight is 0: a zero ``clearance``).
 
     Returns:
         ``formation`` = ``-min(|e| / d, cap)``; ``heading`` = ``-w (1 - cos) / 2``; ``in_slot`` =
@@ -96,7 +96,7 @@ def follower_terms(
         0, 1), room from obstacles before a contact (0 by default: not in SPEC.md §7).
     """
     dtype = slot_error.dtype
-    if obstacle_gap is None or config.follower_clearance_weight == 0:
+    if obstacle_gap is None:
         clearance = torch.zeros_like(slot_error)
     else:
         room = 1.0 - obstacle_gap / config.follower_clearance_distance
