@@ -27,7 +27,6 @@ __all__ = [
     "load_checkpoint",
     "average_weights",
     "averaging_window_start",
-    "mean_square_preactivation",
     "GROUPS",
 ]
 
@@ -103,26 +102,6 @@ def make_critic(env, group: str, net: NetworkConfig | None = None) -> ValueOpera
 def make_policy(env, net: NetworkConfig | None = None) -> TensorDictSequential:
     """Both groups' actors in one module: a TorchRL policy for ``env``."""
     return TensorDictSequential(*(make_actor(env, g, net) for g in GROUPS))
-
-
-def mean_square_preactivation(actor: TensorDictSequential, td, group: str) -> torch.Tensor:
-    """Mean square of ``actor``'s pre-tanh output ``(group, "param")`` on the batch ``td``.
-
-    A deterministic actor whose pre-tanh output grows large gets almost no gradient through its
-    tanh: its action stays at the end of the range whatever the critic says. Added to the actor
-    loss with a small weight (the recipe's ``loss.preactivation_weight.<group>``), this keeps the
-    output off the tanh's flat ends.
-
-    Args:
-        actor: a :func:`make_actor` actor (its first module is the MLP).
-        td: a batch holding ``(group, "observation")``, any batch shape; not modified.
-        group: the actor's group.
-
-    Returns:
-        A scalar, differentiable with respect to the actor's parameters.
-    """
-    # select builds new containers, so the actor's output is not written into td
-    return actor[0](td.select((group, "observation")))[group, "param"].square().mean()
 
 
 def average_weights(

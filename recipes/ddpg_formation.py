@@ -6,7 +6,8 @@
 
 Every vehicle acts on its own local observation; the leader group and the follower group each
 have one actor and one critic (``MultiAgentMLP``, ``share_params=True``, ``centralized=False``),
-so the follower policy learned on ``paper-3`` drives formations of any size. One ``DDPGLoss``,
+so the follower policy learned on ``paper-3`` drives formations of any size. One ``DDPGLoss``
+(with a penalty on the actor's pre-tanh output, ``formation.losses``),
 ``SoftUpdate``, Adam pair and replay buffer per group. Every hyper-parameter is in
 ``ddpg_formation.yaml``; the run's report is written under ``outputs/<run>/``.
 """
@@ -26,7 +27,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import SoftUpdate, ValueEstimators
 from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
@@ -40,8 +41,8 @@ from formation.models import (
     load_checkpoint,
     make_actor,
     make_critic,
-    mean_square_preactivation,
 )
+from formation.losses import PreactivationPenaltyDDPGLoss
 from formation.recipe_config import register_schema
 from formation.tree import as_formation
 
@@ -212,7 +213,14 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     losses, updaters, optims = {}, {}, {}
     for g in GROUPS:
-        loss = DDPGLoss(actors[g], critics[g], delay_actor=True, delay_value=True)
+        loss = PreactivationPenaltyDDPGLoss(
+            actors[g],
+            critics[g],
+            preactivation_key=actors[g][0].out_keys[0],  # the MLP's output, before the tanh
+            preactivation_weight=cfg.loss.preactivation_weight[g],
+            delay_actor=True,
+            delay_value=True,
+        )
         loss.set_keys(
             state_action_value=(g, "state_action_value"),
             reward=(g, "reward"),
@@ -235,7 +243,6 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 weight_decay=cfg.optim.weight_decay,
             ),
         }
-    penalty_weight = {g: float(cfg.loss.preactivation_weight[g]) for g in GROUPS}
     buffers = {
         g: TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer.memory_size, device=cfg.device),
@@ -351,9 +358,6 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 for _ in range(cfg.optim.updates_per_batch):
                     sample = buffers[g].sample()
                     values = losses[g](sample)
-                    if penalty_weight[g] > 0:  # the actor shares the loss's weights
-                        penalty = mean_square_preactivation(actors[g], sample, g)
-                        values["loss_actor"] = values["loss_actor"] + penalty_weight[g] * penalty
                     for name, opt in optims[g].items():
                         values[name].backward()
                         if cfg.optim.max_grad_norm > 0:
@@ -365,6 +369,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                     updaters[g].step()
                 row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
                 row[f"loss/{g}/value"] = float(values["loss_value"].detach())
+                row[f"loss/{g}/preactivation"] = float(values["loss_preactivation"])
                 noise[g].step(1)
                 row[f"train/{g}/sigma"] = float(noise[g].sigma)
             t_updates += time.perf_counter() - t0

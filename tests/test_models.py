@@ -1,4 +1,4 @@
-"""formation.models: weight averaging of actor snapshots, the pre-tanh penalty."""
+"""formation.models: weight averaging of actor snapshots and its window."""
 
 import pytest
 import torch
@@ -12,7 +12,6 @@ from formation.models import (
     load_policy,
     make_actor,
     make_policy,
-    mean_square_preactivation,
 )
 
 
@@ -52,18 +51,6 @@ def test_average_weights_refuses_mismatched_snapshots():
     c = {"leader": {"w": torch.ones(2)}, "followers": {"v": torch.ones(2)}}
     with pytest.raises(ValueError, match="different networks"):
         average_weights([a, c])
-
-
-def test_mean_square_preactivation_is_the_pre_tanh_output_and_trains_the_actor():
-    env = FormationEnv("paper-3", num_envs=3, seed=0)
-    actor = make_actor(env, "leader", NetworkConfig(num_cells=8, depth=1))
-    td = env.reset()
-    value = mean_square_preactivation(actor, td, "leader")
-    expected = actor[0](td.clone())["leader", "param"].square().mean()
-    assert torch.allclose(value, expected)
-    assert ("leader", "param") not in td.keys(True)  # the batch is not written to
-    value.backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
 
 
 def test_averaging_window_is_a_share_of_the_planned_frames():

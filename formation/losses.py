@@ -1,0 +1,80 @@
+"""The recipe's DDPG loss: TorchRL's :class:`~torchrl.objectives.DDPGLoss` with a penalty on the
+actor's pre-tanh output.
+
+A deterministic actor whose pre-tanh output grows large gets almost no gradient through its
+tanh: its action stays at the end of the range whatever the critic says. Adding
+``weight × mean(pre-tanh output²)`` to the actor loss keeps the output off the tanh's flat
+ends (the recipe's ``loss.preactivation_weight.<group>``, docs/training.md).
+
+The penalty reads the pre-tanh output of the actor forward pass that ``DDPGLoss.loss_actor``
+already makes, so it costs no second forward pass.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import DDPGLoss
+
+__all__ = ["PreactivationPenaltyDDPGLoss"]
+
+
+class PreactivationPenaltyDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` whose actor loss adds ``preactivation_weight × mean(pre-tanh output²)``.
+
+    Args:
+        actor_network: the deterministic actor; one of its modules writes
+            ``preactivation_key`` (the pre-tanh output) before its tanh writes the action, as a
+            :func:`formation.models.make_actor` actor does at ``(group, "param")``.
+        value_network: the critic, as for ``DDPGLoss``.
+        preactivation_key: where ``actor_network`` writes its pre-tanh output.
+        preactivation_weight: the penalty's weight, ``>= 0``; 0 gives ``DDPGLoss``'s actor loss
+            unchanged.
+        **kwargs: passed to ``DDPGLoss`` (``delay_actor``, ``delay_value``, ...).
+
+    The loss's output gains ``loss_preactivation``: the (detached) mean square of the pre-tanh
+    output on the batch, whatever the weight; the mean runs over every element (batch, agents,
+    action dimensions). ``loss_actor`` already includes the weighted penalty.
+    """
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        value_network: TensorDictModuleBase,
+        *,
+        preactivation_key: NestedKey,
+        preactivation_weight: float,
+        **kwargs,
+    ) -> None:
+        if not preactivation_weight >= 0:  # also rejects NaN
+            raise ValueError(f"preactivation_weight must be >= 0, got {preactivation_weight}")
+        if preactivation_key not in actor_network.out_keys:
+            raise ValueError(
+                f"the actor writes no {preactivation_key!r}; its outputs are "
+                f"{actor_network.out_keys}"
+            )
+        super().__init__(actor_network, value_network, **kwargs)
+        self.preactivation_key = preactivation_key
+        self.preactivation_weight = float(preactivation_weight)
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``DDPGLoss.loss_actor`` plus the weighted penalty, with ``loss_preactivation``."""
+        outputs = []
+        hook = self.actor_network.register_forward_hook(
+            lambda _module, _args, out: outputs.append(out)
+        )
+        try:
+            loss, metadata = super().loss_actor(tensordict)
+        finally:
+            hook.remove()
+        if len(outputs) != 1:  # a TorchRL whose loss_actor no longer runs the actor once
+            raise RuntimeError(
+                f"DDPGLoss.loss_actor ran the actor {len(outputs)} times, expected once"
+            )
+        penalty = outputs[0].get(self.preactivation_key).square().mean()
+        if self.preactivation_weight > 0:
+            loss = loss + self.preactivation_weight * penalty
+        metadata["loss_preactivation"] = penalty.detach()
+        return loss, metadata

@@ -1,0 +1,83 @@
+"""formation.losses: DDPGLoss with the penalty on the actor's pre-tanh output."""
+
+import math
+
+import pytest
+import torch
+from torchrl.objectives import ValueEstimators
+
+from formation import FormationEnv
+from formation.losses import PreactivationPenaltyDDPGLoss
+from formation.models import NetworkConfig, make_actor, make_critic
+
+NET = NetworkConfig(num_cells=16, depth=1)
+
+
+def _loss(group: str, weight: float, seed: int = 0):
+    torch.manual_seed(seed)
+    env = FormationEnv("paper-3", num_envs=4, seed=seed)
+    actor, critic = make_actor(env, group, NET), make_critic(env, group, NET)
+    batch = env.rollout(3, break_when_any_done=False).reshape(-1)
+    with torch.no_grad():
+        actor(batch.clone())
+        critic(batch.clone())
+    loss = PreactivationPenaltyDDPGLoss(
+        actor,
+        critic,
+        preactivation_key=(group, "param"),
+        preactivation_weight=weight,
+        delay_actor=True,
+        delay_value=True,
+    )
+    loss.set_keys(
+        state_action_value=(group, "state_action_value"),
+        reward=(group, "reward"),
+        done=(group, "done"),
+        terminated=(group, "terminated"),
+        priority=(group, "td_error"),
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+    return loss, actor, batch
+
+
+@pytest.mark.parametrize("group", ["leader", "followers"])
+def test_penalty_is_the_weighted_mean_square_of_the_pre_tanh_output(group):
+    loss, actor, batch = _loss(group, 0.0)
+    plain = loss(batch.clone())
+    pre = actor[0](batch.select((group, "observation")).clone())[group, "param"]
+    expected = pre.square().mean()
+    assert torch.allclose(plain["loss_preactivation"], expected)
+    loss.preactivation_weight = 0.5
+    penalised = loss(batch.clone())
+    assert torch.allclose(penalised["loss_actor"], plain["loss_actor"] + 0.5 * expected)
+    assert torch.allclose(penalised["loss_value"], plain["loss_value"])
+    assert torch.allclose(penalised["loss_preactivation"], expected)
+
+
+def test_penalty_gradient_equals_a_separate_forward_pass():
+    """One forward pass gives the gradient that the loss plus a second actor pass gives."""
+    loss, actor, batch = _loss("leader", 0.0)
+    pre = actor[0](batch.select(("leader", "observation")).clone())["leader", "param"]
+    (loss(batch.clone())["loss_actor"] + 0.3 * pre.square().mean()).backward()
+    expected = [p.grad.clone() for p in actor.parameters()]
+    actor.zero_grad()
+    loss.preactivation_weight = 0.3
+    loss(batch.clone())["loss_actor"].backward()
+    got = [p.grad for p in actor.parameters()]
+    assert all(torch.allclose(g, e, atol=1e-6) for g, e in zip(got, expected, strict=True))
+    assert any(g.abs().sum() > 0 for g in got)
+
+
+@pytest.mark.parametrize("weight", [-0.1, math.nan])
+def test_bad_weight_is_rejected(weight):
+    with pytest.raises(ValueError, match="preactivation_weight must be >= 0"):
+        _loss("leader", weight)
+
+
+def test_a_key_the_actor_does_not_write_is_rejected():
+    env = FormationEnv("paper-3", num_envs=2, seed=0)
+    actor, critic = make_actor(env, "leader", NET), make_critic(env, "leader", NET)
+    with pytest.raises(ValueError, match="the actor writes no"):
+        PreactivationPenaltyDDPGLoss(
+            actor, critic, preactivation_key=("leader", "logits"), preactivation_weight=0.1
+        )
