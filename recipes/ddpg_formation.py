@@ -330,7 +330,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
             auto_register_policy_transforms=False,
         )
         start = time.perf_counter() - train_time
-        t_updates = 0.0
+        t_updates, n_updates = 0.0, 0  # this process's gradient steps (a resume's excluded)
         for batch in collector:
             iteration += 1
             frames += batch.numel()
@@ -367,6 +367,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                         opt.step()
                         opt.zero_grad()
                     updaters[g].step()
+                    n_updates += 1
                 row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
                 row[f"loss/{g}/value"] = float(values["loss_value"].detach())
                 row[f"loss/{g}/preactivation"] = float(values["loss_preactivation"])
@@ -424,10 +425,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         timing = {
             "train_time_s": train_time,
             "frames_per_s": frames / max(train_time, 1e-9),
-            "updates_per_s": iteration
-            * cfg.optim.updates_per_batch
-            * len(GROUPS)
-            / max(t_updates, 1e-9),
+            "updates_per_s": n_updates / max(t_updates, 1e-9),
+            "gradient_updates": n_updates,
         }
         (out / "timing.json").write_text(json.dumps(timing, indent=2))
     ckpt_path = checkpoint(out / "checkpoint.pt")

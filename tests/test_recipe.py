@@ -129,6 +129,8 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
     assert again["counters"]["frames"] == 240
     assert again["counters"]["iteration"] == ckpt["counters"]["iteration"] + 2
     assert len(again["history"]) == len(ckpt["history"]) + 2
+    # its speed counts only its own updates: 2 iterations x 2 updates x 2 groups
+    assert json.loads((resumed / "timing.json").read_text())["gradient_updates"] == 8
     # the snapshots travel with the run; at 240 frames, average_fraction=0.5 keeps those taken
     # at 120 frames or later: the 160-frame one of the first run and the new one
     assert [s["frames"] for s in again["snapshots"]] == [160, 240]
