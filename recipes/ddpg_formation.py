@@ -32,6 +32,7 @@ from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
 from formation.checkpoint import save_atomic
+from formation.losses import PreactivationPenaltyDDPGLoss
 from formation.models import (
     CHECKPOINT_FORMAT,
     GROUPS,
@@ -42,7 +43,6 @@ from formation.models import (
     make_actor,
     make_critic,
 )
-from formation.losses import PreactivationPenaltyDDPGLoss
 from formation.recipe_config import register_schema
 from formation.tree import as_formation
 

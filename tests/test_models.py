@@ -6,11 +6,9 @@ import torch
 from formation import Formation, FormationEnv
 from formation.models import (
     GROUPS,
-    NetworkConfig,
     average_weights,
     averaging_window_start,
     load_policy,
-    make_actor,
     make_policy,
 )
 
