@@ -365,10 +365,8 @@ def test_follower_clearance_term():
     disc = (*(f1 + 9.0 * away).tolist(), 3.0)
     cfg = dict(leader_start=(0.0, -200.0), follower_clearance_weight=0.5)
     env = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, **cfg)
-    td = env.reset()
-    td["leader", "action"] = torch.zeros(1, 1, 1)
-    td["followers", "action"] = torch.zeros(1, 2, 2)
-    out = env.step(td)["next"]
+    env.reset()
+    out = _zero_step(env)
     fx, fy = env.position[0, 1:, 0], env.position[0, 1:, 1]
     gap = torch.hypot(fx - disc[0], fy - disc[1]) - disc[2] - env.config.vehicle_radius
     expected = -0.5 * (1 - gap / 10.0).clamp(0.0, 1.0)
@@ -378,10 +376,8 @@ def test_follower_clearance_term():
     assert float(term[0]) < 0 and float(term[1]) == 0.0
     # off by default: the term is there, and zero
     off = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, leader_start=(0.0, -200.0))
-    td = off.reset()
-    td["leader", "action"] = torch.zeros(1, 1, 1)
-    td["followers", "action"] = torch.zeros(1, 2, 2)
-    assert off.step(td)["next", "followers", "reward_terms", "clearance"].abs().max() == 0
+    off.reset()
+    assert _zero_step(off)["followers", "reward_terms", "clearance"].abs().max() == 0
     with pytest.raises(ValueError, match="follower_clearance_weight"):
         EnvConfig(follower_clearance_weight=-1.0)
     with pytest.raises(ValueError, match="follower_clearance_distance"):
