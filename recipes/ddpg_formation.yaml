@@ -24,7 +24,7 @@ env:
     leader_sees_turn_range: true     # ... and it sees that range (docs/training.md: paper-9 89 -> 91 %, seed 1 64 -> 87 %)
     leader_turn_change_weight: 0.5   # the leader pays for changing its turn rate from one step to the next ...
     leader_turn_change_free_distance: 30.0  # ... in open space only (faded out within 30 m of its clearance) ...
-    leader_sees_turn_rate: true      # ... and sees its turn rate: no zig-zag, paper-3 settled error 8.2 -> 4.7 % (docs/training.md)
+    leader_sees_turn_rate: true      # ... and sees its turn rate: no zig-zag, paper-3 settled error 8.2 -> 4.4 % over 8 seeds (docs/training.md)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
