@@ -25,7 +25,7 @@ env:
     leader_turn_change_weight: 0.5   # the leader pays for changing its turn rate from one step to the next ...
     leader_turn_change_free_distance: 30.0  # ... in open space only (faded out within 30 m of its clearance) ...
     leader_sees_turn_rate: true      # ... and sees its turn rate: no zig-zag, paper-3 settled error 8.2 -> 4.4 % over 8 seeds (docs/training.md)
-    follower_only_obstacles: 8       # 8 training discs only the followers sense (contact: -100, ends nothing): paper-9 82 -> 96 %, recursive-27 25 -> 54 % over 4 seeds; settled error 4.8 -> 7.3 % (docs/training.md)
+    follower_only_obstacles: 8       # 8 training discs only the followers sense (contact: -100, ends nothing): paper-9 86 -> 93 %, recursive-27 34 -> 49 % over 6 seeds; settled error 4.7 -> 6.8 % (docs/training.md)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
