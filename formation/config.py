@@ -126,6 +126,13 @@ class EnvConfig:
     """Every episode adds an offset drawn uniformly from [-this, this] rad to each follower's
     slot bearing (kept only where no two slots come closer than the formation's
     min_separation) [ours]."""
+    start_jitter: float = 0.0
+    """Every episode moves each follower's start (the formation shrunk by ``start_scale``) by an
+    offset drawn uniformly from a disc of radius this times its slot distance, m per m: the
+    followers start off their slots in every direction, behind as well as ahead, as the
+    deep followers of a large formation find themselves when their parents move. An env
+    where two vehicles would start closer than ``min_separation`` (or than they start
+    without the offsets, if closer) keeps the starts without the offsets [ours]."""
     extra_training_obstacles: int = 0
     """Every random layout has this many more discs than [min_obstacles, max_obstacles], drawn
     the same way, so that followers far from the leader's path meet obstacles in training; the
@@ -211,6 +218,7 @@ class EnvConfig:
                 "need 0 < formation_scale_min <= formation_scale_max",
             ),
             (0 <= self.bearing_jitter < math.pi / 2, "need 0 <= bearing_jitter < pi/2"),
+            (0 <= self.start_jitter <= 1, "need 0 <= start_jitter <= 1"),
             (self.extra_training_obstacles >= 0, "extra_training_obstacles must be >= 0"),
             (self.follower_only_obstacles >= 0, "follower_only_obstacles must be >= 0"),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
@@ -271,11 +279,12 @@ class EnvConfig:
 
     @property
     def randomizes_formation(self) -> bool:
-        """Whether episodes draw a scaled / jittered version of the formation."""
+        """Whether episodes draw a scaled / jittered version of the formation or its starts."""
         return (
             self.formation_scale_min != 1.0
             or self.formation_scale_max != 1.0
             or self.bearing_jitter != 0.0
+            or self.start_jitter != 0.0
         )
 
     def leader_turn_range(self, radius: torch.Tensor) -> torch.Tensor:
@@ -303,6 +312,7 @@ class EnvConfig:
             formation_scale_min=1.0,
             formation_scale_max=1.0,
             bearing_jitter=0.0,
+            start_jitter=0.0,
             extra_training_obstacles=0,
             follower_only_obstacles=0,
         )

@@ -214,7 +214,8 @@ class FormationEnv(EnvBase):
         Returns:
             ``(points, reach)``: ``(2 n, 2)`` the nominal offsets at the smallest and largest
             scale, and ``(2 n, 1)`` a radius around each that bounds the bearing jitter's
-            displacement (the sum of ``d * scale_max * jitter`` along the path to the leader), m.
+            displacement (the sum of ``d * scale_max * jitter`` along the path to the leader)
+            plus the start jitter's (``d * scale_max * start_jitter``), m.
         """
         cfg = self.config
         lo, hi = cfg.formation_scale_min, cfg.formation_scale_max
@@ -222,6 +223,7 @@ class FormationEnv(EnvBase):
         for j in self.formation._topological_order():  # once, at construction
             parent = int(self.formation.parent_index[j])
             arc[j + 1] = arc[parent] + self.formation.distances[j] * hi * cfg.bearing_jitter
+        arc[1:] += self.formation.distances * hi * cfg.start_jitter
         points = torch.cat((nominal * lo, nominal * hi))
         return points, torch.cat((arc, arc)).unsqueeze(-1)
 
@@ -259,8 +261,28 @@ class FormationEnv(EnvBase):
         self._radius = torch.where(mask, radius, self._radius)
         self._set_turn_range()
         starts = self._starts.clone()
-        starts[mask] = self.starts[0] + offsets * cfg.start_scale
+        starts[mask] = self._jittered_starts(self.starts[0] + offsets * cfg.start_scale, distance)
         self._starts = starts
+
+    def _jittered_starts(self, starts: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+        """``starts`` ``(k, n, 2)`` (m) with each follower moved by a uniform draw from a disc of
+        radius ``start_jitter * distance`` (``(k, N)``, m); an env whose moved vehicles would
+        come closer than ``min(min_separation, their closest gap unmoved)`` keeps ``starts``."""
+        cfg, dev = self.config, starts.device
+        if cfg.start_jitter == 0:
+            return starts
+        shape = (starts.shape[0], self.num_followers)
+        radius = (
+            cfg.start_jitter * distance * torch.rand(shape, generator=self._gen, device=dev).sqrt()
+        )
+        angle = 2 * math.pi * torch.rand(shape, generator=self._gen, device=dev)
+        shift = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1) * radius.unsqueeze(-1)
+        moved = torch.cat((starts[:, :1], starts[:, 1:] + shift), dim=1)
+        apart = torch.eye(self.num_vehicles, device=dev) * 1e9
+        before = (torch.cdist(starts, starts) + apart).amin((-1, -2))
+        after = (torch.cdist(moved, moved) + apart).amin((-1, -2))
+        crowded = after < before.clamp_max(self.formation.min_separation)
+        return torch.where(crowded.view(-1, 1, 1), starts, moved)
 
     def _offsets(self, distance: torch.Tensor, bearing: torch.Tensor) -> torch.Tensor:
         """Nominal offsets from the leader, world frame at the initial heading, ``(k, n, 2)``.
@@ -282,7 +304,8 @@ class FormationEnv(EnvBase):
         self._random_layouts = obstacles is None
         if cfg.randomizes_formation and not self._random_layouts:
             raise ValueError(
-                "randomised training formations (formation_scale_min/max, bearing_jitter) need "
+                "randomised training formations (formation_scale_min/max, bearing_jitter, "
+                "start_jitter) need "
                 "random obstacle layouts (obstacles=None): a fixed layout is cleared around the "
                 "formation as given; use config.evaluation() for fixed layouts"
             )

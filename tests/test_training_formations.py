@@ -1,5 +1,5 @@
-"""Training-only options (randomised formations, extra and follower-only obstacles) and the
-leader's reward terms."""
+"""Training-only options (randomised formations and starts, extra and follower-only obstacles)
+and the leader's reward terms."""
 
 import math
 
@@ -56,6 +56,36 @@ def test_default_config_keeps_the_formation_and_evaluation_turns_randomisation_o
     cfg = EnvConfig(**RANDOM)
     assert cfg.randomizes_formation and not cfg.evaluation().randomizes_formation
     assert cfg.evaluation().replace(**RANDOM) == cfg
+
+
+def test_start_jitter_moves_each_follower_within_its_disc_and_never_crowds():
+    plain = FormationEnv("paper-9", num_envs=256, seed=5, **RANDOM)
+    plain.reset()
+    env = FormationEnv("paper-9", num_envs=256, seed=5, start_jitter=0.5, **RANDOM)
+    td = env.reset()
+    # the same formations are drawn, and the followers' starts move relative to the leader's
+    # (which the wider envelope may move inward, once for all envs)
+    torch.testing.assert_close(env._slot_distance, plain._slot_distance, rtol=0, atol=0)
+    shift = (env.position - env.position[:, :1]) - (plain.position - plain.position[:, :1])
+    moved = shift[:, 1:].norm(dim=-1)
+    assert float((moved / env._slot_distance).max()) <= 0.5 + 1e-5
+    assert float((moved / env._slot_distance).mean()) > 0.2
+    # some followers now start behind their slot (none does without the jitter)
+    forward = td["followers", "observation"][..., 0]
+    assert float((forward > 0).float().mean()) > 0.1
+    assert not bool((plain.reset()["followers", "observation"][..., 0] > 0).any())
+    gap = torch.cdist(env.position, env.position) + torch.eye(env.num_vehicles) * 1e9
+    unmoved = torch.cdist(plain.position, plain.position) + torch.eye(env.num_vehicles) * 1e9
+    floor = unmoved.amin((-1, -2)).clamp_max(env.formation.min_separation)
+    assert bool((gap.amin((-1, -2)) >= floor).all())
+    assert float(env.position.abs().max()) < env.config.map_half_size - env.config.start_margin
+    again = FormationEnv("paper-9", num_envs=256, seed=5, start_jitter=0.5, **RANDOM)
+    again.reset()
+    torch.testing.assert_close(again.position, env.position, rtol=0, atol=0)
+    cfg = EnvConfig(start_jitter=0.5)
+    assert cfg.randomizes_formation and cfg.evaluation().start_jitter == 0.0
+    with pytest.raises(ValueError, match="start_jitter"):
+        EnvConfig(start_jitter=1.5)
 
 
 def test_extra_training_obstacles_only_in_random_layouts():
