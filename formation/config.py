@@ -111,6 +111,9 @@ class EnvConfig:
     leader_turn_speed_fraction is set) to its observation, after the radius [ours]."""
     leader_sees_turn_rate: bool = False
     """Append the leader's current turn rate / its turn range to its observation, last [ours]."""
+    follower_sees_turn_rate: bool = False
+    """Append the follower's own current turn rate / follower_max_turn_rate to its observation,
+    last [ours]."""
     follower_sees_walls: bool = False
     """Followers also sense the map's edge, last in their observation: for the nearest vertical
     and the nearest horizontal edge, the nearest point of that edge in the body frame / range
@@ -176,6 +179,11 @@ class EnvConfig:
     0, 1)``, g the gap between the follower's disc and the nearest obstacle surface:
     a penalty before the contact, which followers behind a leader that clears their formation
     seldom meet [ours; 0: SPEC.md §7 as written]."""
+    follower_turn_change_weight: float = 0.0
+    """Weight of the followers' ``turn_change`` term, ``-w * ((omega_t - omega_{t-1}) / (2 *
+    follower_max_turn_rate))^2``: a follower's slot turns with its parent's heading, so a
+    parent that steers back and forth swings its followers' slots, d m out, from step to step
+    [ours; 0: SPEC.md §7 as written]."""
     follower_clearance_distance: float = 10.0
     """m, the gap at which the followers' clearance term starts (one step at the followers'
     top speed) [ours]."""
@@ -227,6 +235,7 @@ class EnvConfig:
             (self.follower_clearance_distance > 0, "follower_clearance_distance must be > 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
             (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
+            (self.follower_turn_change_weight >= 0, "follower_turn_change_weight must be >= 0"),
             (
                 self.leader_turn_change_free_distance >= 0,
                 "leader_turn_change_free_distance must be >= 0",

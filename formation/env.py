@@ -496,9 +496,15 @@ class FormationEnv(EnvBase):
             old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
         )
         before = planar_norm(self.target - old_pos[:, 0])
-        turn_change = None  # the leader's change of turn rate, only where a term weighs it
+        # changes of turn rate / twice the limit, (B,) leader and (B, N) followers, only where
+        # a term weighs them
+        turn_change = follower_turn_change = None
         if cfg.leader_turn_change_weight > 0:
             turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * cfg.leader_max_turn_rate)
+        if cfg.follower_turn_change_weight > 0:
+            follower_turn_change = (omega[:, 1:] - self.turn_rate[:, 1:]) / (
+                2 * cfg.follower_max_turn_rate
+            )
         self.position, self.heading, self.speed, self.turn_rate = pos, heading, speed, omega
         self.step_count = self.step_count + 1
 
@@ -527,7 +533,14 @@ class FormationEnv(EnvBase):
             entered = self._entered_follower_only(old_pos, pos, offsets)
             penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         terms = self._reward_terms(
-            slot_state[2], before, after, reached, penalised, nearest_surface, turn_change
+            slot_state[2],
+            before,
+            after,
+            reached,
+            penalised,
+            nearest_surface,
+            turn_change,
+            follower_turn_change,
         )
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
 
@@ -626,13 +639,22 @@ class FormationEnv(EnvBase):
         return entered
 
     def _reward_terms(
-        self, error, before, after, reached, collided, nearest_surface, turn_change
+        self,
+        error,
+        before,
+        after,
+        reached,
+        collided,
+        nearest_surface,
+        turn_change,
+        follower_turn_change=None,
     ) -> dict[str, dict[str, torch.Tensor]]:
         """Reward terms of both groups; ``error``: ``(B, N)`` the followers' slot errors, m;
         ``nearest_surface``: ``(B, n)`` each vehicle's distance to the nearest obstacle surface,
         m;
         ``turn_change``: ``(B,)`` the leader's change of turn rate / (2 leader_max_turn_rate), or
-        None (the term is off)."""
+        None (the term is off); ``follower_turn_change``: ``(B, N)`` the followers' / (2
+        follower_max_turn_rate), or None (off)."""
         cfg = self.config
         surface = nearest_surface[:, 0]  # the leader's
         heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
@@ -658,7 +680,13 @@ class FormationEnv(EnvBase):
         )
         gap = nearest_surface[:, 1:] - cfg.vehicle_radius if cfg.follower_clearance_weight else None
         follow = follower_terms(
-            error, self._slot_distance, heading_error, collided[:, 1:], cfg, gap
+            error,
+            self._slot_distance,
+            heading_error,
+            collided[:, 1:],
+            cfg,
+            gap,
+            follower_turn_change,
         )
         return {
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},
@@ -750,6 +778,7 @@ class FormationEnv(EnvBase):
             neighbour_features(pos, heading, cfg, pairwise),
             cfg,
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
+            turn_rate[:, 1:] / self.max_turn_rate[1:],
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)

@@ -58,6 +58,7 @@ def follower_observation_size(config: EnvConfig) -> int:
         + OBSTACLE_FEATURES * config.num_sensed_obstacles
         + NEIGHBOUR_FEATURES * config.num_sensed_neighbours
         + (WALL_FEATURES if config.follower_sees_walls else 0)
+        + int(config.follower_sees_turn_rate)
     )
 
 
@@ -290,11 +291,13 @@ def follower_observation(
     neighbour_block: torch.Tensor,
     config: EnvConfig,
     wall_block: torch.Tensor | None = None,
+    turn_fraction: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
     block, the neighbour block, when ``slot_error_scale > 0`` ``tanh(error /
-    slot_error_scale)`` in the body frame and, when ``follower_sees_walls``, the wall block.
+    slot_error_scale)`` in the body frame, when ``follower_sees_walls`` the wall block and,
+    when ``follower_sees_turn_rate``, its own last turn rate / its limit.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
@@ -302,6 +305,8 @@ def follower_observation(
         obstacle_block: ``(B, N, K*4)``; neighbour_block: ``(B, N, K'*3)``;
         wall_block: ``(B, N, 6)`` (:func:`wall_features`), required when
             ``config.follower_sees_walls``.
+        turn_fraction: ``(B, N)`` the follower's own last turn rate / its limit, required when
+            ``config.follower_sees_turn_rate``.
 
     Returns:
         ``(B, N, follower_observation_size(config))``.
@@ -330,4 +335,8 @@ def follower_observation(
         if wall_block is None:
             raise ValueError("config.follower_sees_walls needs the wall_block")
         parts.append(wall_block)
+    if config.follower_sees_turn_rate:
+        if turn_fraction is None:
+            raise ValueError("config.follower_sees_turn_rate needs the turn_fraction")
+        parts.append(turn_fraction.unsqueeze(-1))
     return torch.cat(parts, dim=-1)

@@ -13,7 +13,7 @@ from formation.config import EnvConfig
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
 LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn", "turn_change")
-FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision", "clearance")
+FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision", "clearance", "turn_change")
 
 
 def leader_terms(
@@ -78,6 +78,7 @@ def follower_terms(
     collided: torch.Tensor,
     config: EnvConfig,
     obstacle_gap: torch.Tensor | None = None,
+    turn_change_fraction: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Follower terms, each of ``slot_error``'s shape.
 
@@ -88,12 +89,17 @@ def follower_terms(
         collided: bool, the follower's own collision.
         obstacle_gap: the gap between the follower's disc and the nearest obstacle surface,
             m (None, as the env passes when the term's weight is 0: a zero ``clearance``).
+        turn_change_fraction: ``(omega_t - omega_{t-1}) / (2 follower_max_turn_rate)``, in
+            [-1, 1] (None, as the env passes when the term's weight is 0: a zero
+            ``turn_change``).
 
     Returns:
         ``formation`` = ``-min(|e| / d, cap)``; ``heading`` = ``-w (1 - cos) / 2``; ``in_slot`` =
         +bonus when ``|e| < in_slot_radius``; ``collision`` = -collision_penalty;
         ``clearance`` = -follower_clearance_weight * clamp(1 - gap / follower_clearance_distance,
-        0, 1), room from obstacles before a contact (0 by default: not in SPEC.md §7).
+        0, 1), room from obstacles before a contact (0 by default: not in SPEC.md §7);
+        ``turn_change`` = -follower_turn_change_weight * turn_change_fraction^2, no steering
+        back and forth from step to step (0 by default: not in SPEC.md §7).
     """
     dtype = slot_error.dtype
     if obstacle_gap is None:
@@ -101,10 +107,15 @@ def follower_terms(
     else:
         room = 1.0 - obstacle_gap / config.follower_clearance_distance
         clearance = -config.follower_clearance_weight * room.clamp(0.0, 1.0)
+    if turn_change_fraction is None:
+        turn_change = torch.zeros_like(slot_error)
+    else:
+        turn_change = -config.follower_turn_change_weight * turn_change_fraction.square()
     return {
         "formation": -(slot_error / distance).clamp_max(config.formation_error_cap),
         "heading": -config.heading_weight * 0.5 * (1.0 - torch.cos(heading_error)),
         "in_slot": (slot_error < config.in_slot_radius).to(dtype) * config.in_slot_bonus,
         "collision": collided.to(dtype) * -config.collision_penalty,
         "clearance": clearance,
+        "turn_change": turn_change,
     }

@@ -412,3 +412,34 @@ def test_follower_clearance_term():
         EnvConfig(follower_clearance_weight=-1.0)
     with pytest.raises(ValueError, match="follower_clearance_distance"):
         EnvConfig(follower_clearance_distance=0.0)
+
+
+def test_follower_turn_change_term_and_turn_rate_observation():
+    cfg = dict(follower_turn_change_weight=0.5, follower_sees_turn_rate=True)
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, **cfg)
+    td = env.reset()
+    plain = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
+    assert (
+        td["followers", "observation"].shape[-1]
+        == plain.reset()["followers", "observation"].shape[-1] + 1
+    )
+    values, seen = [], []
+    # f1: 0 -> full left, steady, full left -> full right; f2 never turns
+    for command in (1.0, 1.0, -1.0):
+        td["leader", "action"] = torch.zeros(1, 1, 1)
+        td["followers", "action"] = torch.tensor([[[command, 0.0], [0.0, 0.0]]])
+        td = env.step(td)["next"]
+        values.append(td["followers", "reward_terms", "turn_change"][0, :, 0].tolist())
+        seen.append(td["followers", "observation"][0, :, -1].tolist())
+    assert [v[0] for v in values] == pytest.approx([-0.5 * 0.25, 0.0, -0.5], abs=1e-6)
+    assert [v[1] for v in values] == [0.0, 0.0, 0.0]
+    torch.testing.assert_close(
+        torch.tensor(seen), torch.tensor([[1.0, 0.0], [1.0, 0.0], [-1.0, 0.0]])
+    )
+    # off by default: the term is there, and zero
+    td = plain.reset()
+    td["leader", "action"] = torch.zeros(1, 1, 1)
+    td["followers", "action"] = torch.ones(1, 2, 2)
+    assert plain.step(td)["next", "followers", "reward_terms", "turn_change"].abs().max() == 0
+    with pytest.raises(ValueError, match="follower_turn_change_weight"):
+        EnvConfig(follower_turn_change_weight=-1.0)
