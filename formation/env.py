@@ -778,7 +778,7 @@ class FormationEnv(EnvBase):
             neighbour_features(pos, heading, cfg, pairwise),
             cfg,
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
-            turn_rate[:, 1:] / self.max_turn_rate[1:],
+            turn_rate[:, 1:] / self.max_turn_rate[1:] if cfg.follower_sees_turn_rate else None,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)
