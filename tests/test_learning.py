@@ -22,7 +22,7 @@ def test_ddpg_learns_an_obstacle_free_formation(tmp_path):
     out = tmp_path / "learn"
     run(
         f"output_dir={out}",
-        "collector.total_frames=192000",
+        "collector.total_frames=256000",
         "+env.overrides.min_obstacles=0",
         "+env.overrides.max_obstacles=0",
         "eval.interval_frames=64000",
