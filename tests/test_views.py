@@ -186,6 +186,7 @@ OPTIONS = dict(
     leader_sees_turn_range=True,
     leader_sees_turn_rate=True,
     follower_sees_walls=True,
+    follower_sees_turn_rate=True,
 )
 
 

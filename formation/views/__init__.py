@@ -151,6 +151,9 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
             beyond = (p - cfg.map_half_size) / cfg.sensing_range  # one step out of the map
             low += [-1.0] * 4 + [-beyond] * 2
             high += [1.0] * 4 + [1.0] * 2
+        if cfg.follower_sees_turn_rate:  # omega / follower_max_turn_rate; omega is clipped
+            low += [-1.0]
+            high += [1.0]
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]
