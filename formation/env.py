@@ -240,8 +240,7 @@ class FormationEnv(EnvBase):
         )
         distance = self.slot_distance * scale  # (k, N)
         offsets = self._offsets(distance, self.slot_bearing + jitter)
-        gap = torch.cdist(offsets, offsets) + torch.eye(self.num_vehicles, device=dev) * 1e9
-        crowded = gap.amin((-1, -2)) < self.formation.min_separation
+        crowded = _closest_gap(offsets) < self.formation.min_separation
         if bool(crowded.any()):  # those envs keep the bearings as given (scaling keeps gaps)
             jitter = torch.where(crowded.unsqueeze(-1), 0.0, jitter)
             offsets = self._offsets(distance, self.slot_bearing + jitter)
@@ -278,10 +277,8 @@ class FormationEnv(EnvBase):
         angle = 2 * math.pi * torch.rand(shape, generator=self._gen, device=dev)
         shift = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1) * radius.unsqueeze(-1)
         moved = torch.cat((starts[:, :1], starts[:, 1:] + shift), dim=1)
-        apart = torch.eye(self.num_vehicles, device=dev) * 1e9
-        before = (torch.cdist(starts, starts) + apart).amin((-1, -2))
-        after = (torch.cdist(moved, moved) + apart).amin((-1, -2))
-        crowded = after < before.clamp_max(self.formation.min_separation)
+        floor = _closest_gap(starts).clamp_max(self.formation.min_separation)
+        crowded = _closest_gap(moved) < floor
         return torch.where(crowded.view(-1, 1, 1), starts, moved)
 
     def _offsets(self, distance: torch.Tensor, bearing: torch.Tensor) -> torch.Tensor:
@@ -766,19 +763,20 @@ class FormationEnv(EnvBase):
             turn_range.view(b, 1),
             turn_rate[:, :1],
         )
+        turn_fraction = turn_rate / self.max_turn_rate  # (B, n), each vehicle's last omega / limit
         follower_obs = follower_observation(
             slot_vec,
             heading[:, 1:],
             speed[:, 1:],
             heading.index_select(1, idx),
             speed.index_select(1, idx),
-            turn_rate.index_select(1, idx) / self.max_turn_rate[idx],
+            turn_fraction.index_select(1, idx),
             distance,
             obstacle_block[:, 1:],
             neighbour_features(pos, heading, cfg, pairwise),
             cfg,
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
-            turn_rate[:, 1:] / self.max_turn_rate[1:] if cfg.follower_sees_turn_rate else None,
+            turn_fraction[:, 1:] if cfg.follower_sees_turn_rate else None,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)
@@ -840,3 +838,10 @@ class FormationEnv(EnvBase):
             f"FormationEnv({self.num_vehicles} vehicles, num_envs={self.num_envs}, "
             f"device={self.device})"
         )
+
+
+def _closest_gap(points: torch.Tensor) -> torch.Tensor:
+    """The smallest distance between two of the ``(k, n, 2)`` points of each row, ``(k,)``, m."""
+    n = points.shape[-2]
+    apart = torch.eye(n, device=points.device) * 1e9
+    return (torch.cdist(points, points) + apart).amin((-1, -2))
