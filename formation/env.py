@@ -92,6 +92,13 @@ class FormationEnv(EnvBase):
         bank_offset: first bank layout, with ``obstacles="bank"``.
         validate_actions: check action shapes and NaNs at every step (a clear error instead of a
             silent wrong result); costs one host sync per step.
+        mix: more training formations (``Formation``, preset names or files), each with the
+            formation's number of followers. Every episode of an env (random layouts only)
+            draws one of them with probability ``mix_share`` (uniformly among them), otherwise
+            ``formation``; follower ``j`` keeps its place in the ``followers`` group whatever
+            the tree, so one follower policy learns following the leader and following a
+            follower. ``formation`` stays the one evaluated, rendered and reported.
+        mix_share: share of episodes drawn from ``mix``, in (0, 1].
         **overrides: any :class:`~formation.config.EnvConfig` field, e.g. ``max_steps=200``.
 
     Example:
@@ -111,6 +118,8 @@ class FormationEnv(EnvBase):
         device: torch.device | str = "cpu",
         bank_offset: int = 0,
         validate_actions: bool = True,
+        mix: Sequence[Formation | str] = (),
+        mix_share: float = 0.5,
         **overrides,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
@@ -128,6 +137,7 @@ class FormationEnv(EnvBase):
         self.num_envs = num_envs
         self.num_vehicles = self.formation.num_vehicles
         self.num_followers = self.formation.num_followers
+        self._setup_mix(mix, mix_share, obstacles)
         self._setup_geometry()
         self._setup_obstacles(obstacles, bank_offset)
         self._make_specs()
@@ -136,6 +146,40 @@ class FormationEnv(EnvBase):
         self.set_seed(0 if seed is None else seed)
 
     # ------------------------------------------------------------------ setup
+    def _setup_mix(self, mix, share: float, obstacles) -> None:
+        """``_trees``: the formation, then the ``mix`` formations; their parents, slot
+        distances (m) and bearings (rad) stacked ``(T, N)``."""
+        trees = [self.formation, *(as_formation(f) for f in mix)]
+        for tree in trees[1:]:
+            if tree.num_followers != self.num_followers:
+                raise FormationError(
+                    f"mix formation {tree!r} has {tree.num_followers} followers; every mix "
+                    f"formation needs the formation's {self.num_followers}"
+                )
+        if isinstance(share, bool) or not 0.0 < float(share) <= 1.0:
+            raise ValueError(f"mix_share must lie in (0, 1], got {share!r}")
+        self._mixed = len(trees) > 1
+        if self._mixed and obstacles is not None:
+            raise ValueError(
+                "mix formations need random obstacle layouts (obstacles=None): a fixed "
+                "layout is cleared around the formation as given"
+            )
+        self.mix_share = float(share)
+        self._trees = trees
+        self._tree_parent = torch.stack([t.parent_index for t in trees]).to(self.device)
+        self._tree_distance = torch.stack([t.distances for t in trees]).to(self.device)
+        self._tree_bearing = torch.stack([t.bearings for t in trees]).to(self.device)
+        self._depth = max(t.depth for t in trees)
+        self._min_separation = min(t.min_separation for t in trees)
+
+    def _parents(self, envs: torch.Tensor | None = None) -> torch.Tensor | None:
+        """Each follower's parent in the current episodes, ``(B, N)`` vehicle indices (of the
+        envs ``envs`` only, if given); None without mix formations (the formation's, in every
+        env)."""
+        if not self._mixed:
+            return None
+        return self._parent if envs is None else self._parent[envs]
+
     def _setup_geometry(self) -> None:
         cfg, dev = self.config, self.device
         nominal = self.formation.nominal_offsets()
@@ -148,7 +192,11 @@ class FormationEnv(EnvBase):
         # start_margin inside the map and the formation, once spread into its slots, fits too.
         # With randomised training formations, the box holds every formation that can be drawn.
         leader = torch.tensor(cfg.leader_start)
-        spread, reach = self._formation_envelope(nominal)
+        envelopes = [
+            self._formation_envelope(t, t.nominal_offsets() @ rotation.T) for t in self._trees
+        ]
+        spread = torch.cat([points for points, _ in envelopes])
+        reach = torch.cat([r for _, r in envelopes])
         shift = torch.zeros(2)
         for points, margin in ((spread * cfg.start_scale, cfg.start_margin), (spread, 0.0)):
             bound = cfg.map_half_size - margin - cfg.vehicle_radius
@@ -165,6 +213,7 @@ class FormationEnv(EnvBase):
         self.target = target
         self.initial_distance = torch.linalg.vector_norm(target - self.starts[0])
         self.parent_index = self.formation.parent_index.to(dev)
+        self._parent = self.parent_index.expand(self.num_envs, -1)  # (B, N), mixes only
         self.slot_distance = self.formation.distances.to(dev)
         self.slot_bearing = self.formation.bearings.to(dev)
         self.half_width = torch.tensor(self.formation.half_width(), device=dev)
@@ -208,8 +257,11 @@ class FormationEnv(EnvBase):
         # the leader's largest change of turn rate in one step, rad/s (B, 1)
         self._leader_turn_step = (cfg.leader_slot_accel * cfg.dt / self._radius).unsqueeze(-1)
 
-    def _formation_envelope(self, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Where the vehicles of any formation this env can draw may sit, relative to the leader.
+    def _formation_envelope(
+        self, tree: Formation, nominal: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the vehicles of any version of ``tree`` this env can draw may sit, relative to
+        the leader; ``nominal`` ``(n, 2)``: its offsets at the initial heading, m.
 
         Returns:
             ``(points, reach)``: ``(2 n, 2)`` the nominal offsets at the smallest and largest
@@ -220,10 +272,10 @@ class FormationEnv(EnvBase):
         cfg = self.config
         lo, hi = cfg.formation_scale_min, cfg.formation_scale_max
         arc = torch.zeros(self.num_vehicles)
-        for j in self.formation._topological_order():  # once, at construction
-            parent = int(self.formation.parent_index[j])
-            arc[j + 1] = arc[parent] + self.formation.distances[j] * hi * cfg.bearing_jitter
-        arc[1:] += self.formation.distances * hi * cfg.start_jitter
+        for j in tree._topological_order():  # once, at construction
+            parent = int(tree.parent_index[j])
+            arc[j + 1] = arc[parent] + tree.distances[j] * hi * cfg.bearing_jitter
+        arc[1:] += tree.distances * hi * cfg.start_jitter
         points = torch.cat((nominal * lo, nominal * hi))
         return points, torch.cat((arc, arc)).unsqueeze(-1)
 
@@ -238,17 +290,27 @@ class FormationEnv(EnvBase):
         jitter = (torch.rand(k, self.num_followers, generator=self._gen, device=dev) * 2 - 1) * (
             cfg.bearing_jitter
         )
-        distance = self.slot_distance * scale  # (k, N)
-        offsets = self._offsets(distance, self.slot_bearing + jitter)
-        crowded = _closest_gap(offsets) < self.formation.min_separation
+        distance, bearing, parents = self.slot_distance, self.slot_bearing, None
+        if self._mixed:  # which tree each episode uses: 0 the formation, 1.. the mix
+            mixed = torch.rand(k, generator=self._gen, device=dev) < self.mix_share
+            pick = torch.randint(1, len(self._trees), (k,), generator=self._gen, device=dev).where(
+                mixed, 0
+            )
+            distance, bearing = self._tree_distance[pick], self._tree_bearing[pick]
+            parents = self._tree_parent[pick]
+            self._parent = self._parent.clone()
+            self._parent[mask] = parents
+        distance = distance * scale  # (k, N)
+        offsets = self._offsets(distance, bearing + jitter, parents)
+        crowded = _closest_gap(offsets) < self._min_separation
         if bool(crowded.any()):  # those envs keep the bearings as given (scaling keeps gaps)
             jitter = torch.where(crowded.unsqueeze(-1), 0.0, jitter)
-            offsets = self._offsets(distance, self.slot_bearing + jitter)
+            offsets = self._offsets(distance, bearing + jitter, parents)
         m = mask.view(-1, 1)
         fill = torch.zeros(self.num_envs, self.num_followers, device=dev)
         fill[mask] = distance
         self._slot_distance = torch.where(m, fill, self._slot_distance)
-        fill[mask] = self.slot_bearing + jitter
+        fill[mask] = bearing + jitter
         self._slot_bearing = torch.where(m, fill, self._slot_bearing)
         half = torch.zeros(self.num_envs, device=dev)
         turn = cfg.initial_heading - math.pi / 2
@@ -277,23 +339,26 @@ class FormationEnv(EnvBase):
         angle = 2 * math.pi * torch.rand(shape, generator=self._gen, device=dev)
         shift = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1) * radius.unsqueeze(-1)
         moved = torch.cat((starts[:, :1], starts[:, 1:] + shift), dim=1)
-        floor = _closest_gap(starts).clamp_max(self.formation.min_separation)
+        floor = _closest_gap(starts).clamp_max(self._min_separation)
         crowded = _closest_gap(moved) < floor
         return torch.where(crowded.view(-1, 1, 1), starts, moved)
 
-    def _offsets(self, distance: torch.Tensor, bearing: torch.Tensor) -> torch.Tensor:
+    def _offsets(
+        self, distance: torch.Tensor, bearing: torch.Tensor, parents: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Nominal offsets from the leader, world frame at the initial heading, ``(k, n, 2)``.
 
         Args:
             distance, bearing: ``(k, N)`` slot distances (m) and bearings (rad).
+            parents: ``(k, N)`` each follower's parent (vehicle index); default: the
+                formation's.
         """
         angle = self.config.initial_heading + bearing
         step = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1) * distance.unsqueeze(-1)
         offsets = torch.zeros(distance.shape[0], self.num_vehicles, 2, device=distance.device)
-        for _ in range(self.formation.depth):  # level by level, all vehicles at once
-            offsets = torch.cat(
-                (offsets[:, :1], offsets.index_select(1, self.parent_index) + step), dim=1
-            )
+        for _ in range(self._depth):  # level by level, all vehicles at once
+            parent_offsets = _of_parents(offsets, parents, self.parent_index)
+            offsets = torch.cat((offsets[:, :1], parent_offsets + step), dim=1)
         return offsets
 
     def _setup_obstacles(self, obstacles, bank_offset: int) -> None:
@@ -444,7 +509,7 @@ class FormationEnv(EnvBase):
     def _reset_envs(self, mask: torch.Tensor) -> None:
         cfg = self.config
         m = mask.view(-1, 1)
-        if cfg.randomizes_formation:
+        if cfg.randomizes_formation or self._mixed:
             self._draw_formations(mask)
         self.position = torch.where(m.unsqueeze(-1), self._starts, self.position)
         self.heading = torch.where(
@@ -463,7 +528,9 @@ class FormationEnv(EnvBase):
                         k, self._follower_disc_config, self._gen, self.starts[0], self.device
                     )
                     new = torch.cat((new, extra), dim=1)
-                starts = self._starts[mask] if cfg.randomizes_formation else self.starts
+                starts = (
+                    self._starts[mask] if cfg.randomizes_formation or self._mixed else self.starts
+                )
                 new = clear_starts(new, starts, self._start_clearance())
                 self.obstacles[mask] = new
 
@@ -654,7 +721,8 @@ class FormationEnv(EnvBase):
         follower_max_turn_rate), or None (off)."""
         cfg = self.config
         surface = nearest_surface[:, 0]  # the leader's
-        heading_error = self.heading.index_select(1, self.parent_index) - self.heading[:, 1:]
+        parent_heading = _of_parents(self.heading, self._parents(), self.parent_index)
+        heading_error = parent_heading - self.heading[:, 1:]
         turn = self.turn_rate[:, 0] / self.max_turn_rate[0]
         clearance = self._half_width + (cfg.vehicle_radius + cfg.leader_clearance_margin)
         spare = max(cfg.follower_max_speed - cfg.leader_speed, 1e-6)
@@ -716,10 +784,10 @@ class FormationEnv(EnvBase):
         bearing, distance = self._slot_bearing, self._slot_distance
         if envs is not None:
             bearing, distance = bearing[envs], distance[envs]
-        idx = self.parent_index
-        angle = heading.index_select(1, idx) + bearing
+        parents, idx = self._parents(envs), self.parent_index
+        angle = _of_parents(heading, parents, idx) + bearing
         offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
-        return position.index_select(1, idx) + distance.unsqueeze(-1) * offset
+        return _of_parents(position, parents, idx) + distance.unsqueeze(-1) * offset
 
     def _observe(
         self,
@@ -739,7 +807,7 @@ class FormationEnv(EnvBase):
             pos, heading, speed, turn_rate = pos[envs], heading[envs], speed[envs], turn_rate[envs]
             obstacles, step_count = obstacles[envs], step_count[envs]
         b = pos.shape[0]
-        idx = self.parent_index
+        parents, idx = self._parents(envs), self.parent_index
         distance, half_width, radius = self._slot_distance, self._half_width, self._radius
         turn_range = self._turn_range[:, 0]
         if envs is not None:
@@ -768,9 +836,9 @@ class FormationEnv(EnvBase):
             slot_vec,
             heading[:, 1:],
             speed[:, 1:],
-            heading.index_select(1, idx),
-            speed.index_select(1, idx),
-            turn_fraction.index_select(1, idx),
+            _of_parents(heading, parents, idx),
+            _of_parents(speed, parents, idx),
+            _of_parents(turn_fraction, parents, idx),
             distance,
             obstacle_block[:, 1:],
             neighbour_features(pos, heading, cfg, pairwise),
@@ -838,6 +906,19 @@ class FormationEnv(EnvBase):
             f"FormationEnv({self.num_vehicles} vehicles, num_envs={self.num_envs}, "
             f"device={self.device})"
         )
+
+
+def _of_parents(
+    values: torch.Tensor, parents: torch.Tensor | None, parent_index: torch.Tensor
+) -> torch.Tensor:
+    """Each follower's parent's entry of ``values`` ``(b, n, ...)``: ``(b, N, ...)``.
+
+    ``parents`` ``(b, N)``: each env's parent indices, or None: ``parent_index`` ``(N,)`` in
+    every env."""
+    if parents is None:
+        return values.index_select(1, parent_index)
+    index = parents.view(*parents.shape, *([1] * (values.dim() - 2)))
+    return values.gather(1, index.expand(-1, -1, *values.shape[2:]))
 
 
 def _closest_gap(points: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,8 @@ __all__ = ["RecipeConfig", "register_schema"]
 @dataclass
 class EnvSection:
     formation: str = MISSING
+    mix_formations: list[str] = MISSING
+    mix_share: float = MISSING
     num_envs: int = MISSING
     overrides: dict[str, Any] = MISSING
 

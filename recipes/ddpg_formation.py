@@ -93,6 +93,12 @@ def check_config(cfg: DictConfig) -> None:
                 f"eval.selection_formations: {name!r} is the training formation or one of "
                 "eval.formations; model selection must use other formations"
             )
+    for name in cfg.env.mix_formations:
+        if as_formation(name) in evaluated:
+            raise ValueError(
+                f"env.mix_formations: {name!r} is one of eval.formations; the evaluated "
+                "formations stay out of training"
+            )
 
 
 def run_dir(cfg: DictConfig) -> Path:
@@ -108,6 +114,8 @@ def make_env(cfg: DictConfig, num_envs: int, seed: int) -> TransformedEnv:
         num_envs=num_envs,
         seed=seed,
         device=cfg.device,
+        mix=list(cfg.env.mix_formations),
+        mix_share=cfg.env.mix_share,
         **OmegaConf.to_container(cfg.env.overrides),
     )
     # (g, "episode_reward"): the running return of each vehicle, for the learning curves.

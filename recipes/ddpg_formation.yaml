@@ -12,6 +12,8 @@ output_dir: null             # run folder; null: outputs/<date>_<time>_<exp_name
 
 env:
   formation: paper-3         # training formation: a preset name or a YAML/JSON formation file
+  mix_formations: []        # more training formations with as many followers (e.g. recipes/formations/chain-3.yaml) ...
+  mix_share: 0.5             # ... drawn by this share of the episodes (the rest: env.formation)
   num_envs: 64               # formations simulated in parallel
   overrides:                 # formation.EnvConfig fields; add others with +env.overrides.max_steps=300
     slot_error_scale: 2.0    # followers also see tanh(slot error / 2 m): +19 pts paper-3, +42 pts paper-9 (docs/training.md)

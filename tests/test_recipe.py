@@ -177,6 +177,8 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("+env.overrides.max_step=10", "unknown EnvConfig key(s) ['max_step']"),
         ("env.formation=paper-4", "unknown formation preset 'paper-4'"),
         ("eval.selection_formations=[paper-9]", "model selection must use other formations"),
+        ("env.mix_formations=[paper-9]", "the evaluated formations stay out of training"),
+        ("env.mix_share=0", "mix_share must lie in (0, 1]"),
         ("eval.average_fraction=1.5", "eval.average_fraction must lie in [0, 1]"),
         (
             "loss.preactivation_weight.followers=-0.1",

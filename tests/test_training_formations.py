@@ -8,6 +8,7 @@ import torch
 
 from formation import FormationEnv
 from formation.config import EnvConfig
+from formation.tree import FormationError, as_formation
 
 RANDOM = dict(formation_scale_min=0.6, formation_scale_max=1.5, bearing_jitter=0.3)
 
@@ -443,3 +444,51 @@ def test_follower_turn_change_term_and_turn_rate_observation():
     assert plain.step(td)["next", "followers", "reward_terms", "turn_change"].abs().max() == 0
     with pytest.raises(ValueError, match="follower_turn_change_weight"):
         EnvConfig(follower_turn_change_weight=-1.0)
+
+
+CHAIN = "recipes/formations/chain-3.yaml"
+
+
+def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
+    chain, tree = as_formation(CHAIN), as_formation("paper-3")
+    env = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
+    env.reset()
+    chained = env._parent[:, 1] == 1  # f2 follows f1
+    assert torch.equal(env._parent[:, 0], torch.zeros(400, dtype=torch.long))
+    assert 0.18 < float(chained.float().mean()) < 0.32
+    # each episode starts in its own tree, shrunk, inside the map; the leader sees its radius
+    cfg = env.config
+    for envs, t in ((chained, chain), (~chained, tree)):
+        start = torch.tensor(cfg.leader_start) + t.nominal_offsets() * cfg.start_scale
+        torch.testing.assert_close(env.position[envs], start.expand(int(envs.sum()), -1, -1))
+        torch.testing.assert_close(env._radius[envs], torch.full((int(envs.sum()),), t.radius()))
+    assert float(env.position.abs().max()) < cfg.map_half_size - cfg.start_margin
+    # after random steps the slots and the parent features follow each episode's own parents
+    td = env.reset()
+    for _ in range(10):
+        td = env.rand_step(td)["next"]
+    going = env.step_count > 0  # not reset in between
+    chained = env._parent[:, 1] == 1
+    pos, heading = env.position, env.heading
+    for envs, t in ((chained & going, chain), (~chained & going, tree)):
+        torch.testing.assert_close(env.formation_slots()[envs], t.slots(pos, heading)[envs])
+    parent = torch.where(chained, heading[:, 1], heading[:, 0])
+    sin_heading_error = td["followers", "observation"][:, 1, 2]
+    torch.testing.assert_close(
+        sin_heading_error[going], torch.sin(parent - heading[:, 2])[going], atol=1e-5, rtol=0
+    )
+    # the same seed draws the same trees
+    again = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
+    again.reset()
+    first = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
+    first.reset()
+    assert torch.equal(again._parent, first._parent)
+
+
+def test_mix_formations_are_checked():
+    with pytest.raises(FormationError, match="has 4 followers; every mix formation needs"):
+        FormationEnv("paper-3", mix=["paper-5"])
+    with pytest.raises(ValueError, match=r"mix_share must lie in \(0, 1\]"):
+        FormationEnv("paper-3", mix=[CHAIN], mix_share=0.0)
+    with pytest.raises(ValueError, match="mix formations need random obstacle layouts"):
+        FormationEnv("paper-3", mix=[CHAIN], obstacles="bank")
