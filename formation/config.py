@@ -129,6 +129,11 @@ class EnvConfig:
     """Every episode adds an offset drawn uniformly from [-this, this] rad to each follower's
     slot bearing (kept only where no two slots come closer than the formation's
     min_separation) [ours]."""
+    leader_width_scale_max: float = 1.0
+    """Every episode multiplies the half-width and the radius the leader works with (what it
+    sees of them, its clearance term, its turn range) by a factor drawn uniformly from [1,
+    this], the followers' slots unchanged: the leader practises the clearance and the turn
+    range of formations wider than the training formation (training only) [ours; 1: off]."""
     start_jitter: float = 0.0
     """Every episode moves each follower's start (the formation shrunk by ``start_scale``) by an
     offset drawn uniformly from a disc of radius this times its slot distance, m per m: the
@@ -232,6 +237,7 @@ class EnvConfig:
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
+            (self.leader_width_scale_max >= 1, "leader_width_scale_max must be >= 1"),
             (self.follower_clearance_distance > 0, "follower_clearance_distance must be > 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),
             (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
@@ -288,12 +294,14 @@ class EnvConfig:
 
     @property
     def randomizes_formation(self) -> bool:
-        """Whether episodes draw a scaled / jittered version of the formation or its starts."""
+        """Whether episodes draw a scaled / jittered version of the formation, its starts or the
+        leader's width."""
         return (
             self.formation_scale_min != 1.0
             or self.formation_scale_max != 1.0
             or self.bearing_jitter != 0.0
             or self.start_jitter != 0.0
+            or self.leader_width_scale_max != 1.0
         )
 
     def leader_turn_range(self, radius: torch.Tensor) -> torch.Tensor:
@@ -322,6 +330,7 @@ class EnvConfig:
             formation_scale_max=1.0,
             bearing_jitter=0.0,
             start_jitter=0.0,
+            leader_width_scale_max=1.0,
             extra_training_obstacles=0,
             follower_only_obstacles=0,
         )

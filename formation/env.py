@@ -315,10 +315,14 @@ class FormationEnv(EnvBase):
         half = torch.zeros(self.num_envs, device=dev)
         turn = cfg.initial_heading - math.pi / 2
         lateral = offsets[..., 0] * math.cos(turn) + offsets[..., 1] * math.sin(turn)
-        half[mask] = lateral.abs().amax(-1)
+        widen = 1.0
+        if cfg.leader_width_scale_max != 1.0:  # what the leader works with, not the slots
+            u = torch.rand(k, generator=self._gen, device=dev)
+            widen = 1.0 + (cfg.leader_width_scale_max - 1.0) * u
+        half[mask] = lateral.abs().amax(-1) * widen
         self._half_width = torch.where(mask, half, self._half_width)
         radius = torch.zeros(self.num_envs, device=dev)
-        radius[mask] = torch.linalg.vector_norm(offsets, dim=-1).amax(-1)
+        radius[mask] = torch.linalg.vector_norm(offsets, dim=-1).amax(-1) * widen
         self._radius = torch.where(mask, radius, self._radius)
         self._set_turn_range()
         starts = self._starts.clone()
@@ -367,7 +371,7 @@ class FormationEnv(EnvBase):
         if cfg.randomizes_formation and not self._random_layouts:
             raise ValueError(
                 "randomised training formations (formation_scale_min/max, bearing_jitter, "
-                "start_jitter) need "
+                "start_jitter, leader_width_scale_max) need "
                 "random obstacle layouts (obstacles=None): a fixed layout is cleared around the "
                 "formation as given; use config.evaluation() for fixed layouts"
             )

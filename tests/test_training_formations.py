@@ -492,3 +492,25 @@ def test_mix_formations_are_checked():
         FormationEnv("paper-3", mix=[CHAIN], mix_share=0.0)
     with pytest.raises(ValueError, match="mix formations need random obstacle layouts"):
         FormationEnv("paper-3", mix=[CHAIN], obstacles="bank")
+
+
+def test_leader_width_scale_widens_what_the_leader_works_with_and_not_the_slots():
+    cfg = EnvConfig(
+        leader_width_scale_max=3.0, leader_sees_half_width=True, leader_turn_speed_fraction=1.0
+    )
+    env = FormationEnv("paper-3", num_envs=256, seed=0, config=cfg)
+    td = env.reset()
+    tree = env.formation
+    factor = env._half_width / tree.half_width()
+    assert float(factor.min()) >= 1.0 and float(factor.max()) <= 3.0 and float(factor.std()) > 0.4
+    torch.testing.assert_close(env._radius / tree.radius(), factor)  # one factor per episode
+    torch.testing.assert_close(env._slot_distance, tree.distances.expand(256, -1))
+    torch.testing.assert_close(env._turn_range[:, 0], cfg.leader_turn_range(env._radius))
+    seen = td["leader", "observation"][:, 0, -1]  # the half-width column, last here
+    torch.testing.assert_close(seen, env._half_width / cfg.sensing_range)
+    again = FormationEnv("paper-3", num_envs=256, seed=0, config=cfg)
+    again.reset()
+    assert torch.equal(again._half_width, env._half_width)
+    assert cfg.evaluation().leader_width_scale_max == 1.0
+    with pytest.raises(ValueError, match="leader_width_scale_max must be >= 1"):
+        EnvConfig(leader_width_scale_max=0.5)
