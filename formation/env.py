@@ -172,6 +172,12 @@ class FormationEnv(EnvBase):
         self._depth = max(t.depth for t in trees)
         self._min_separation = min(t.min_separation for t in trees)
 
+    def episode_parents(self) -> torch.Tensor:
+        """Each follower's parent in the current episode of every env, ``(B, N)`` vehicle indices
+        (0: the leader, ``j``: follower ``j - 1``): the formation's, or with ``mix`` the drawn
+        tree's."""
+        return self._parent.clone()
+
     def _parents(self, envs: torch.Tensor | None = None) -> torch.Tensor | None:
         """Each follower's parent in the current episodes, ``(B, N)`` vehicle indices (of the
         envs ``envs`` only, if given); None without mix formations (the formation's, in every

@@ -453,8 +453,8 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
     chain, tree = as_formation(CHAIN), as_formation("paper-3")
     env = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
     env.reset()
-    chained = env._parent[:, 1] == 1  # f2 follows f1
-    assert torch.equal(env._parent[:, 0], torch.zeros(400, dtype=torch.long))
+    chained = env.episode_parents()[:, 1] == 1  # f2 follows f1
+    assert torch.equal(env.episode_parents()[:, 0], torch.zeros(400, dtype=torch.long))
     assert 0.18 < float(chained.float().mean()) < 0.32
     # each episode starts in its own tree, shrunk, inside the map; the leader sees its radius
     cfg = env.config
@@ -468,7 +468,7 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
     for _ in range(10):
         td = env.rand_step(td)["next"]
     going = env.step_count > 0  # not reset in between
-    chained = env._parent[:, 1] == 1
+    chained = env.episode_parents()[:, 1] == 1
     pos, heading = env.position, env.heading
     for envs, t in ((chained & going, chain), (~chained & going, tree)):
         torch.testing.assert_close(env.formation_slots()[envs], t.slots(pos, heading)[envs])
@@ -482,7 +482,9 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
     again.reset()
     first = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
     first.reset()
-    assert torch.equal(again._parent, first._parent)
+    assert torch.equal(again.episode_parents(), first.episode_parents())
+    plain = FormationEnv("paper-3", num_envs=4)
+    assert torch.equal(plain.episode_parents(), torch.zeros(4, 2, dtype=torch.long))
 
 
 def test_mix_formations_are_checked():
