@@ -153,6 +153,12 @@ class EnvConfig:
     not clear while the leader's task, episodes included, stays as it is; never in evaluation.
     The classical controller, which reads every disc of ``env.obstacles``, treats them as
     ordinary ones [ours]."""
+    follower_only_on_paths: int = 0
+    """This many of the follower-only discs are centred on a follower's slot line instead of
+    anywhere: a point drawn uniformly from the middle 70 % of the straight line from the
+    leader's start to the target, shifted by a random follower's slot offset (the episode's
+    formation, facing the target) and by up to one disc radius across the line. The followers
+    so meet discs that their slots run into, as the outer slots of a wide formation do [ours]."""
 
     # Rewards (§7)
     goal_reward: float = 100.0
@@ -234,6 +240,10 @@ class EnvConfig:
             (0 <= self.start_jitter <= 1, "need 0 <= start_jitter <= 1"),
             (self.extra_training_obstacles >= 0, "extra_training_obstacles must be >= 0"),
             (self.follower_only_obstacles >= 0, "follower_only_obstacles must be >= 0"),
+            (
+                0 <= self.follower_only_on_paths <= self.follower_only_obstacles,
+                "need 0 <= follower_only_on_paths <= follower_only_obstacles",
+            ),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
@@ -333,6 +343,7 @@ class EnvConfig:
             leader_width_scale_max=1.0,
             extra_training_obstacles=0,
             follower_only_obstacles=0,
+            follower_only_on_paths=0,
         )
 
     def full_leader_steering(self) -> EnvConfig:

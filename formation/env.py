@@ -537,12 +537,42 @@ class FormationEnv(EnvBase):
                     extra = sample_layouts(
                         k, self._follower_disc_config, self._gen, self.starts[0], self.device
                     )
+                    if cfg.follower_only_on_paths:
+                        extra = self._onto_slot_paths(extra, mask)
                     new = torch.cat((new, extra), dim=1)
                 starts = (
                     self._starts[mask] if cfg.randomizes_formation or self._mixed else self.starts
                 )
                 new = clear_starts(new, starts, self._start_clearance())
                 self.obstacles[mask] = new
+
+    def _onto_slot_paths(self, discs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``discs`` ``(k, F, 3)`` (the follower-only discs of the envs in ``mask``) with the
+        first ``follower_only_on_paths`` centred on a random follower's slot line: the leader's
+        straight line from its start to the target, shifted by that follower's slot offset (the
+        env's current formation, turned to face the target), m."""
+        cfg, dev, p = self.config, self.device, self.config.follower_only_on_paths
+        envs = mask.nonzero().squeeze(-1)
+        k = envs.numel()
+        offsets = self._offsets(
+            self._slot_distance[envs], self._slot_bearing[envs], self._parents(envs)
+        )[:, 1:]  # (k, N, 2) world frame at the initial heading
+        start = self.starts[0]
+        line = self.target - start
+        turn = float(torch.atan2(line[1], line[0])) - cfg.initial_heading
+        c, s = math.cos(turn), math.sin(turn)
+        offsets = torch.stack(
+            (c * offsets[..., 0] - s * offsets[..., 1], s * offsets[..., 0] + c * offsets[..., 1]),
+            dim=-1,
+        )
+        who = torch.randint(0, self.num_followers, (k, p), generator=self._gen, device=dev)
+        u = torch.rand(k, p, 2, generator=self._gen, device=dev)
+        along = 0.15 + 0.7 * u[..., :1]  # (k, p, 1)
+        normal = torch.stack((-line[1], line[0])) / torch.linalg.vector_norm(line)
+        across = (u[..., 1:] * 2 - 1) * discs[:, :p, 2:]
+        shift = offsets.gather(1, who.unsqueeze(-1).expand(-1, -1, 2))
+        centre = start + along * line + shift + across * normal
+        return torch.cat((torch.cat((centre, discs[:, :p, 2:]), -1), discs[:, p:]), dim=1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config

@@ -516,3 +516,40 @@ def test_leader_width_scale_widens_what_the_leader_works_with_and_not_the_slots(
     assert cfg.evaluation().leader_width_scale_max == 1.0
     with pytest.raises(ValueError, match="leader_width_scale_max must be >= 1"):
         EnvConfig(leader_width_scale_max=0.5)
+
+
+def test_follower_only_discs_on_slot_paths_sit_on_a_followers_slot_line():
+    env = FormationEnv(
+        "paper-3",
+        num_envs=64,
+        seed=0,
+        follower_only_obstacles=6,
+        follower_only_on_paths=4,
+        formation_scale_min=0.6,
+        formation_scale_max=2.5,
+    )
+    env.reset()
+    cfg, start = env.config, env.starts[0]
+    line = env.target - start
+    unit = line / torch.linalg.vector_norm(line)
+    offsets = env._offsets(env._slot_distance, env._slot_bearing)[:, 1:]  # (B, N, 2), north
+    turn = float(torch.atan2(line[1], line[0])) - cfg.initial_heading
+    c, s = math.cos(turn), math.sin(turn)
+    facing = torch.stack(
+        (c * offsets[..., 0] - s * offsets[..., 1], s * offsets[..., 0] + c * offsets[..., 1]), -1
+    )
+    discs = env.obstacles[:, -6:]  # the follower-only discs, the moved ones first
+
+    def across(d):  # (B, F) the distance of each disc centre from the nearest slot line, m
+        rel = d[..., None, :2] - start - facing[:, None]  # (B, F, N, 2)
+        along = (rel * unit).sum(-1, keepdim=True)
+        return torch.linalg.vector_norm(rel - along * unit, dim=-1).amin(-1)
+
+    active = discs[..., 2] > 0
+    moved, free = discs[:, :4], discs[:, 4:]
+    assert bool((across(moved) <= moved[..., 2] + 1e-3)[active[:, :4]].all())
+    assert float((across(free) > free[..., 2])[active[:, 4:]].float().mean()) > 0.5
+    assert float(active[:, :4].float().mean()) > 0.9  # few cleared by the starts
+    assert cfg.evaluation().follower_only_on_paths == 0
+    with pytest.raises(ValueError, match="follower_only_on_paths <= follower_only_obstacles"):
+        EnvConfig(follower_only_obstacles=2, follower_only_on_paths=3)
