@@ -32,6 +32,7 @@ env:
     start_jitter: 0.5                # ... each follower starts up to 0.5 d off its start, behind its slot as well as ahead ...
     follower_turn_change_weight: 0.5 # ... pays for changing its turn rate ...
     follower_sees_turn_rate: true    # ... and sees it: settled error 6.8 -> 5.1 %, paper-9 93 -> 96 %, recursive-27 49 -> 55 % over 6 seeds (docs/training.md)
+    leader_width_scale_max: 3.0      # the leader trains with its half-width and radius widened by U(1, 3): recursive-27 55 -> 66 % over 6 seeds (docs/training.md)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
