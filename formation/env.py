@@ -519,7 +519,8 @@ class FormationEnv(EnvBase):
     def _reset_envs(self, mask: torch.Tensor) -> None:
         cfg = self.config
         m = mask.view(-1, 1)
-        if cfg.randomizes_formation or self._mixed:
+        draws = cfg.randomizes_formation or self._mixed  # per-env formations and starts
+        if draws:
             self._draw_formations(mask)
         self.position = torch.where(m.unsqueeze(-1), self._starts, self.position)
         self.heading = torch.where(
@@ -540,9 +541,7 @@ class FormationEnv(EnvBase):
                     if cfg.follower_only_on_paths:
                         extra = self._onto_slot_paths(extra, mask)
                     new = torch.cat((new, extra), dim=1)
-                starts = (
-                    self._starts[mask] if cfg.randomizes_formation or self._mixed else self.starts
-                )
+                starts = self._starts[mask] if draws else self.starts
                 new = clear_starts(new, starts, self._start_clearance())
                 self.obstacles[mask] = new
 
@@ -554,17 +553,12 @@ class FormationEnv(EnvBase):
         cfg, dev, p = self.config, self.device, self.config.follower_only_on_paths
         envs = mask.nonzero().squeeze(-1)
         k = envs.numel()
-        offsets = self._offsets(
-            self._slot_distance[envs], self._slot_bearing[envs], self._parents(envs)
-        )[:, 1:]  # (k, N, 2) world frame at the initial heading
         start = self.starts[0]
         line = self.target - start
-        turn = float(torch.atan2(line[1], line[0])) - cfg.initial_heading
-        c, s = math.cos(turn), math.sin(turn)
-        offsets = torch.stack(
-            (c * offsets[..., 0] - s * offsets[..., 1], s * offsets[..., 0] + c * offsets[..., 1]),
-            dim=-1,
-        )
+        turn = torch.atan2(line[1], line[0]) - cfg.initial_heading  # every bearing turned by it
+        offsets = self._offsets(
+            self._slot_distance[envs], self._slot_bearing[envs] + turn, self._parents(envs)
+        )[:, 1:]  # (k, N, 2) world frame, the formation facing the target
         who = torch.randint(0, self.num_followers, (k, p), generator=self._gen, device=dev)
         u = torch.rand(k, p, 2, generator=self._gen, device=dev)
         along = 0.15 + 0.7 * u[..., :1]  # (k, p, 1)
