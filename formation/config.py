@@ -114,6 +114,13 @@ class EnvConfig:
     follower_sees_turn_rate: bool = False
     """Append the follower's own current turn rate / follower_max_turn_rate to its observation,
     last [ours]."""
+    follower_slot_clearance: float = 0.0
+    """When > 0, a follower whose slot lies inside a sensed obstacle disc, or within
+    ``vehicle_radius`` + this of its surface, tracks that slot pushed radially out of the disc
+    to that gap: its observation's slot error and its ``formation`` and ``in_slot`` terms use
+    the pushed slot, in training and in evaluation alike. The env's ``("followers", "slot")``
+    and ``("followers", "slot_error")``, and so every metric, keep the formation's own slot, m
+    [ours; 0: SPEC.md §5 and §7 as written]."""
     follower_sees_walls: bool = False
     """Followers also sense the map's edge, last in their observation: for the nearest vertical
     and the nearest horizontal edge, the nearest point of that edge in the body frame / range
@@ -247,6 +254,7 @@ class EnvConfig:
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
+            (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),
             (self.leader_width_scale_max >= 1, "leader_width_scale_max must be >= 1"),
             (self.follower_clearance_distance > 0, "follower_clearance_distance must be > 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),

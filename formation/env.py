@@ -23,6 +23,7 @@ from formation.events import Event
 from formation.geometry import (
     closest_approach_distance_sq,
     planar_norm,
+    push_out_of_discs,
     segment_point_distance_sq,
 )
 from formation.observations import (
@@ -625,13 +626,13 @@ class FormationEnv(EnvBase):
         timeout = (self.step_count >= cfg.max_steps) & (root_event == Event.NONE)
         root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
 
-        slot_state = self._slot_state(pos, heading)
+        slot_state = self._slot_state(pos, heading, self.obstacles, offsets)
         penalised = collided
         if self._follower_only:
             entered = self._entered_follower_only(old_pos, pos, offsets)
             penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         terms = self._reward_terms(
-            slot_state[2],
+            slot_state[4],
             before,
             after,
             reached,
@@ -793,13 +794,30 @@ class FormationEnv(EnvBase):
         }
 
     def _slot_state(
-        self, position: torch.Tensor, heading: torch.Tensor, envs: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(slots, slot - position, |slot - position|)``: ``(B, N, 2)``, ``(B, N, 2)``,
-        ``(B, N)``, world frame, m (arguments as :meth:`formation_slots`)."""
+        self,
+        position: torch.Tensor,
+        heading: torch.Tensor,
+        obstacles: torch.Tensor,
+        offsets: ObstacleOffsets,
+        envs: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """``(slots, slot - position, |slot - position|, tracked - position, |tracked -
+        position|)``: ``(B, N, 2)``, ``(B, N, 2)``, ``(B, N)``, ``(B, N, 2)``, ``(B, N)``, world
+        frame, m. ``tracked`` is the slot each follower tracks: its slot pushed out of the
+        obstacles it senses when ``follower_slot_clearance > 0``, else the slot itself (the
+        same tensors). ``obstacles`` ``(B, M, 3)`` and ``offsets`` (:meth:`_obstacle_offsets`
+        of ``position``) belong to the same envs; other arguments as :meth:`formation_slots`."""
+        cfg = self.config
         slots = self.formation_slots(position, heading, envs)
         offset = slots - position[:, 1:]
-        return slots, offset, planar_norm(offset)
+        error = planar_norm(offset)
+        if cfg.follower_slot_clearance <= 0:
+            return slots, offset, error, offset, error
+        radius = obstacles[:, None, :, 2]
+        sensed = offsets.distance[:, 1:] - radius < cfg.sensing_range
+        gap = cfg.vehicle_radius + cfg.follower_slot_clearance
+        tracked = push_out_of_discs(slots, obstacles, gap, sensed) - position[:, 1:]
+        return slots, offset, error, tracked, planar_norm(tracked)
 
     def formation_slots(
         self,
@@ -847,12 +865,11 @@ class FormationEnv(EnvBase):
         if envs is not None:
             distance, half_width, radius = distance[envs], half_width[envs], radius[envs]
             turn_range = turn_range[envs]
-        if slot_state is None:
-            slot_state = self._slot_state(pos, heading, envs)
-        slots, slot_vec, slot_error = slot_state
-        if obstacle_block is None:
+        if slot_state is None or obstacle_block is None:
             offsets = self._obstacle_offsets(pos, obstacles)
             obstacle_block = sense_obstacles(pos, heading, obstacles, cfg, offsets)[0]
+            slot_state = self._slot_state(pos, heading, obstacles, offsets, envs)
+        slots, _, slot_error, tracked_vec, _ = slot_state
         leader_obs = leader_observation(
             pos[:, :1],
             heading[:, :1],
@@ -867,7 +884,7 @@ class FormationEnv(EnvBase):
         )
         turn_fraction = turn_rate / self.max_turn_rate  # (B, n), each vehicle's last omega / limit
         follower_obs = follower_observation(
-            slot_vec,
+            tracked_vec,
             heading[:, 1:],
             speed[:, 1:],
             _of_parents(heading, parents, idx),

@@ -17,6 +17,7 @@ __all__ = [
     "closest_approach_distance",
     "closest_approach_distance_sq",
     "smallest_k",
+    "push_out_of_discs",
 ]
 
 # Performance notes for the CPU kernels these functions run on (measured at 1024 envs x 9
@@ -152,3 +153,41 @@ def smallest_k(values: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
         return torch.cat((first, second), -1), torch.cat((i, j), -1)
     index = torch.argsort(values, dim=-1)[..., :k]
     return torch.gather(values, -1, index), index
+
+
+def push_out_of_discs(
+    points: torch.Tensor, discs: torch.Tensor, gap: float, active: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Each point moved radially out of the disc it lies deepest in, to ``gap`` m beyond its
+    surface; points farther than ``gap`` from every disc stay where they are.
+
+    Args:
+        points: ``(B, N, 2)`` world frame, m.
+        discs: ``(B, M, 3)`` discs ``(x, y, r)``, m.
+        gap: m, the distance from a disc surface within which a point counts as inside.
+        active: ``(B, N, M)`` bool, the discs that count for each point (None: all).
+
+    Returns:
+        ``(B, N, 2)``, m. Only the deepest disc is pushed out of: where two inflated discs
+        overlap, the point may land inside the other. A point at a disc's very centre goes out
+        along +x.
+    """
+    dx = points[..., 0].unsqueeze(-1) - discs[:, None, :, 0]  # (B, N, M)
+    dy = points[..., 1].unsqueeze(-1) - discs[:, None, :, 1]
+    distance = torch.addcmul(dx * dx, dy, dy).sqrt_()
+    reach = (discs[:, None, :, 2] + gap).expand_as(distance)
+    depth = reach - distance
+    if active is not None:
+        depth = depth.masked_fill(~active, -torch.inf)
+    deepest, index = depth.max(-1, keepdim=True)  # (B, N, 1)
+    dx, dy, distance = (torch.gather(v, -1, index) for v in (dx, dy, distance))
+    reach = torch.gather(reach, -1, index)
+    centred = distance < 1e-9
+    scale = reach / distance.clamp_min(1e-9)
+    pushed_x = torch.where(centred, reach, dx * scale) + (points[..., :1] - dx)
+    pushed_y = torch.where(centred, 0.0, dy * scale) + (points[..., 1:] - dy)
+    inside = deepest > 0
+    return torch.cat(
+        (torch.where(inside, pushed_x, points[..., :1]), torch.where(inside, pushed_y, points[..., 1:])),
+        dim=-1,
+    )
