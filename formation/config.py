@@ -121,6 +121,10 @@ class EnvConfig:
     the pushed slot, in training and in evaluation alike. The env's ``("followers", "slot")``
     and ``("followers", "slot_error")``, and so every metric, keep the formation's own slot, m
     [ours; 0: SPEC.md §5 and §7 as written]."""
+    follower_slot_push_across: bool = False
+    """With ``follower_slot_clearance``: push the slot out across its parent's heading (to the
+    side of the disc's centre it lies on) instead of radially, so that a slot that runs
+    through a disc slides round its edge on that side and never jumps to the far side [ours]."""
     follower_sees_walls: bool = False
     """Followers also sense the map's edge, last in their observation: for the nearest vertical
     and the nearest horizontal edge, the nearest point of that edge in the body frame / range

@@ -816,7 +816,11 @@ class FormationEnv(EnvBase):
         radius = obstacles[:, None, :, 2]
         sensed = offsets.distance[:, 1:] - radius < cfg.sensing_range
         gap = cfg.vehicle_radius + cfg.follower_slot_clearance
-        tracked = push_out_of_discs(slots, obstacles, gap, sensed) - position[:, 1:]
+        across = None
+        if cfg.follower_slot_push_across:
+            angle = _of_parents(heading, self._parents(envs), self.parent_index) + math.pi / 2
+            across = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
+        tracked = push_out_of_discs(slots, obstacles, gap, sensed, across) - position[:, 1:]
         return slots, offset, error, tracked, planar_norm(tracked)
 
     def formation_slots(

@@ -156,21 +156,28 @@ def smallest_k(values: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 def push_out_of_discs(
-    points: torch.Tensor, discs: torch.Tensor, gap: float, active: torch.Tensor | None = None
+    points: torch.Tensor,
+    discs: torch.Tensor,
+    gap: float,
+    active: torch.Tensor | None = None,
+    across: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Each point moved radially out of the disc it lies deepest in, to ``gap`` m beyond its
-    surface; points farther than ``gap`` from every disc stay where they are.
+    """Each point moved out of the disc it lies deepest in, to ``gap`` m beyond its surface;
+    points farther than ``gap`` from every disc stay where they are.
 
     Args:
         points: ``(B, N, 2)`` world frame, m.
         discs: ``(B, M, 3)`` discs ``(x, y, r)``, m.
         gap: m, the distance from a disc surface within which a point counts as inside.
         active: ``(B, N, M)`` bool, the discs that count for each point (None: all).
+        across: ``(B, N, 2)`` unit vectors, world frame: when given, each point moves along its
+            vector (forwards or backwards, to the side of the centre it lies on) instead of
+            radially, so that a point moving across it slides round the disc's edge.
 
     Returns:
         ``(B, N, 2)``, m. Only the deepest disc is pushed out of: where two inflated discs
         overlap, the point may land inside the other. A point at a disc's very centre goes out
-        along +x.
+        along +x (or along ``across``).
     """
     dx = points[..., 0].unsqueeze(-1) - discs[:, None, :, 0]  # (B, N, M)
     dy = points[..., 1].unsqueeze(-1) - discs[:, None, :, 1]
@@ -182,10 +189,20 @@ def push_out_of_discs(
     deepest, index = depth.max(-1, keepdim=True)  # (B, N, 1)
     dx, dy, distance = (torch.gather(v, -1, index) for v in (dx, dy, distance))
     reach = torch.gather(reach, -1, index)
-    centred = distance < 1e-9
-    scale = reach / distance.clamp_min(1e-9)
-    pushed_x = torch.where(centred, reach, dx * scale) + (points[..., :1] - dx)
-    pushed_y = torch.where(centred, 0.0, dy * scale) + (points[..., 1:] - dy)
+    cx, cy = points[..., :1] - dx, points[..., 1:] - dy  # the deepest disc's centre
+    if across is None:
+        centred = distance < 1e-9
+        scale = reach / distance.clamp_min(1e-9)
+        pushed_x = torch.where(centred, reach, dx * scale) + cx
+        pushed_y = torch.where(centred, 0.0, dy * scale) + cy
+    else:
+        ux, uy = across[..., :1], across[..., 1:]
+        side = torch.addcmul(dx * ux, dy, uy)  # the offset's component along the vector
+        along_x, along_y = dx - side * ux, dy - side * uy  # and the rest
+        rest_sq = torch.addcmul(along_x * along_x, along_y, along_y)
+        out = (reach * reach - rest_sq).clamp_min(0.0).sqrt_()
+        out = torch.where(side < 0, -out, out)
+        pushed_x, pushed_y = cx + along_x + out * ux, cy + along_y + out * uy
     inside = deepest > 0
     return torch.cat(
         (torch.where(inside, pushed_x, points[..., :1]), torch.where(inside, pushed_y, points[..., 1:])),

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import check_env_specs
 
-from formation import Event, Formation, FormationEnv, FormationError
+from formation import EnvConfig, Event, Formation, FormationEnv, FormationError
 
 
 def act(env, leader=0.0, followers=None):
@@ -185,6 +185,45 @@ def rollout(env, steps=60):
         out.append(td["next"].clone())
         td = nxt
     return torch.stack(out, 1)
+
+
+def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
+    slot = FormationEnv("paper-3", obstacles=[]).reset()["followers", "slot"][0, 0]
+    # a 3 m disc whose centre lies 1 m east of follower 0's slot
+    disc = (float(slot[0]) + 1.0, float(slot[1]), 3.0)
+    plain = FormationEnv("paper-3", obstacles=[disc])
+    pushed = FormationEnv(
+        "paper-3", obstacles=[disc], config=EnvConfig(follower_slot_clearance=2.0)
+    )
+    assert float(pushed.obstacles[0, 0, 2]) == 3.0  # the disc is active
+    td_plain, td = plain.reset(), pushed.reset()
+    for key in ("slot", "slot_error", "position"):  # what the metrics read: the formation's slot
+        assert torch.equal(td["followers", key], td_plain["followers", key])
+    leader = td["leader", "position"][0, 0]
+    d = float(torch.linalg.vector_norm(slot - leader))
+    # the tracked slot: west of the centre by 3 + vehicle_radius (1) + 2 = 6 m
+    tracked = torch.tensor([disc[0] - 6.0, disc[1]])
+    position, heading = td["followers", "position"][0, 0], float(td["followers", "heading"][0, 0])
+    world = tracked - position
+    forward = world[0] * math.cos(heading) + world[1] * math.sin(heading)
+    left = -world[0] * math.sin(heading) + world[1] * math.cos(heading)
+    obs, obs_plain = td["followers", "observation"][0], td_plain["followers", "observation"][0]
+    assert torch.allclose(obs[0, :2], torch.stack((forward, left)) / d, atol=1e-5)
+    assert not torch.allclose(obs[0, :2], obs_plain[0, :2])
+    assert torch.equal(obs[1], obs_plain[1])  # follower 1's slot is clear of the disc
+    assert torch.equal(obs[0, 2:], obs_plain[0, 2:])
+    # the formation term pays the tracked slot's error, the metrics keep the slot's own
+    after = pushed.step(td.update(act(pushed)))["next", "followers"]
+    nxt = plain.step(td_plain.update(act(plain)))["next", "followers"]
+    formation, formation_plain = after["reward_terms", "formation"], nxt["reward_terms", "formation"]
+    assert float(formation[0, 1]) == float(formation_plain[0, 1])
+    tracked_error = float(torch.linalg.vector_norm(after["observation"][0, 0, :2]))  # / d
+    assert float(formation[0, 0]) == pytest.approx(-tracked_error, abs=1e-5)
+    assert float(formation_plain[0, 0]) == pytest.approx(-float(nxt["slot_error"][0, 0]) / d)
+    assert float(formation[0, 0]) != pytest.approx(float(formation_plain[0, 0]), abs=1e-3)
+    assert torch.equal(after["slot_error"], nxt["slot_error"])
+    with pytest.raises(ValueError, match="follower_slot_clearance"):
+        EnvConfig(follower_slot_clearance=-1.0)
 
 
 def test_same_seed_same_rollout_and_global_rng_untouched():

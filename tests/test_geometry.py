@@ -5,6 +5,7 @@ import torch
 
 from formation.geometry import (
     closest_approach_distance,
+    push_out_of_discs,
     segment_point_distance,
     smallest_k,
     to_body_frame,
@@ -66,3 +67,20 @@ def test_smallest_k_matches_a_sort(k):
     expected = torch.sort(values, dim=-1).values[..., :k]
     assert torch.equal(got, expected)
     assert torch.equal(torch.gather(values, -1, index), got)
+
+
+def test_push_out_of_discs_moves_points_radially_to_the_gap_out_of_the_deepest_disc():
+    points = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [20.0, 0.0], [0.0, -2.0], [5.5, 0.0]]])
+    discs = torch.tensor([[[0.0, 0.0, 5.0], [1.0, 0.0, 2.0]]])
+    out = push_out_of_discs(points, discs, 1.0)
+    # the centre of disc 0 goes out along +x; (3, 0) lies deeper in disc 0 (3 m) than in disc 1
+    # (1 m); (20, 0) is clear; (5.5, 0) lies within the 1 m gap of disc 0
+    expected = torch.tensor([[[6.0, 0.0], [6.0, 0.0], [20.0, 0.0], [0.0, -6.0], [6.0, 0.0]]])
+    assert torch.allclose(out, expected, atol=1e-6)
+    active = torch.ones(1, 5, 2, dtype=torch.bool)
+    active[0, 1, 0] = False  # point 1 does not count disc 0: out of disc 1 only, to 2 + 1 m
+    out = push_out_of_discs(points, discs, 1.0, active)
+    assert torch.allclose(out[0, 1], torch.tensor([4.0, 0.0]))
+    assert torch.allclose(out[0, [0, 2, 3, 4]], expected[0, [0, 2, 3, 4]], atol=1e-6)
+    active[0, 3] = False  # nothing counts for point 3: it stays inside
+    assert torch.equal(push_out_of_discs(points, discs, 1.0, active)[0, 3], points[0, 3])

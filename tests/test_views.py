@@ -187,6 +187,7 @@ OPTIONS = dict(
     leader_sees_turn_rate=True,
     follower_sees_walls=True,
     follower_sees_turn_rate=True,
+    follower_slot_clearance=4.0,
 )
 
 
