@@ -205,6 +205,9 @@ def push_out_of_discs(
         pushed_x, pushed_y = cx + along_x + out * ux, cy + along_y + out * uy
     inside = deepest > 0
     return torch.cat(
-        (torch.where(inside, pushed_x, points[..., :1]), torch.where(inside, pushed_y, points[..., 1:])),
+        (
+            torch.where(inside, pushed_x, points[..., :1]),
+            torch.where(inside, pushed_y, points[..., 1:]),
+        ),
         dim=-1,
     )

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs import check_env_specs
 
 from formation import EnvConfig, Event, Formation, FormationEnv, FormationError
+from formation.geometry import push_out_of_discs
 
 
 def act(env, leader=0.0, followers=None):
@@ -189,8 +190,8 @@ def rollout(env, steps=60):
 
 def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
     slot = FormationEnv("paper-3", obstacles=[]).reset()["followers", "slot"][0, 0]
-    # a 3 m disc whose centre lies 1 m east of follower 0's slot
-    disc = (float(slot[0]) + 1.0, float(slot[1]), 3.0)
+    # a 3 m disc whose centre lies 1 m east and 1 m north of follower 0's slot
+    disc = (float(slot[0]) + 1.0, float(slot[1]) + 1.0, 3.0)
     plain = FormationEnv("paper-3", obstacles=[disc])
     pushed = FormationEnv(
         "paper-3", obstacles=[disc], config=EnvConfig(follower_slot_clearance=2.0)
@@ -201,8 +202,8 @@ def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
         assert torch.equal(td["followers", key], td_plain["followers", key])
     leader = td["leader", "position"][0, 0]
     d = float(torch.linalg.vector_norm(slot - leader))
-    # the tracked slot: west of the centre by 3 + vehicle_radius (1) + 2 = 6 m
-    tracked = torch.tensor([disc[0] - 6.0, disc[1]])
+    # the tracked slot: south-west of the centre by 3 + vehicle_radius (1) + 2 = 6 m
+    tracked = torch.tensor([disc[0], disc[1]]) - 6.0 / math.sqrt(2.0)
     position, heading = td["followers", "position"][0, 0], float(td["followers", "heading"][0, 0])
     world = tracked - position
     forward = world[0] * math.cos(heading) + world[1] * math.sin(heading)
@@ -215,13 +216,30 @@ def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
     # the formation term pays the tracked slot's error, the metrics keep the slot's own
     after = pushed.step(td.update(act(pushed)))["next", "followers"]
     nxt = plain.step(td_plain.update(act(plain)))["next", "followers"]
-    formation, formation_plain = after["reward_terms", "formation"], nxt["reward_terms", "formation"]
+    formation, formation_plain = (
+        after["reward_terms", "formation"],
+        nxt["reward_terms", "formation"],
+    )
     assert float(formation[0, 1]) == float(formation_plain[0, 1])
     tracked_error = float(torch.linalg.vector_norm(after["observation"][0, 0, :2]))  # / d
     assert float(formation[0, 0]) == pytest.approx(-tracked_error, abs=1e-5)
     assert float(formation_plain[0, 0]) == pytest.approx(-float(nxt["slot_error"][0, 0]) / d)
     assert float(formation[0, 0]) != pytest.approx(float(formation_plain[0, 0]), abs=1e-3)
     assert torch.equal(after["slot_error"], nxt["slot_error"])
+    # across the parent's heading instead: the slot keeps its component along that heading
+    config = EnvConfig(follower_slot_clearance=2.0, follower_slot_push_across=True)
+    td = FormationEnv("paper-3", obstacles=[disc], config=config).reset()
+    angle = float(td["leader", "heading"][0, 0, 0]) + math.pi / 2
+    across = torch.tensor([math.cos(angle), math.sin(angle)])
+    tracked = push_out_of_discs(
+        slot.view(1, 1, 2), torch.tensor([[disc]]), 3.0, None, across.view(1, 1, 2)
+    )
+    world = tracked.view(2) - position
+    forward = world[0] * math.cos(heading) + world[1] * math.sin(heading)
+    left = -world[0] * math.sin(heading) + world[1] * math.cos(heading)
+    obs_across = td["followers", "observation"][0, 0, :2]
+    assert torch.allclose(obs_across, torch.stack((forward, left)) / d, atol=1e-5)
+    assert not torch.allclose(obs_across, obs[0, :2], atol=1e-3)
     with pytest.raises(ValueError, match="follower_slot_clearance"):
         EnvConfig(follower_slot_clearance=-1.0)
 

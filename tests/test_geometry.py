@@ -84,3 +84,19 @@ def test_push_out_of_discs_moves_points_radially_to_the_gap_out_of_the_deepest_d
     assert torch.allclose(out[0, [0, 2, 3, 4]], expected[0, [0, 2, 3, 4]], atol=1e-6)
     active[0, 3] = False  # nothing counts for point 3: it stays inside
     assert torch.equal(push_out_of_discs(points, discs, 1.0, active)[0, 3], points[0, 3])
+
+
+def test_push_out_of_discs_across_a_direction_keeps_the_along_component():
+    points = torch.tensor([[[0.0, 1.0], [3.0, -1.0], [20.0, 0.0], [-4.0, 0.5], [0.0, 0.0]]])
+    discs = torch.tensor([[[0.0, 0.0, 5.0]]])
+    across = torch.tensor([0.0, 1.0]).expand(1, 5, 2)  # push along +-y, keep x
+    out = push_out_of_discs(points, discs, 1.0, across=across)
+    expected = torch.tensor(
+        [[[0.0, 6.0], [3.0, -math.sqrt(27.0)], [20.0, 0.0], [-4.0, math.sqrt(20.0)], [0.0, 6.0]]]
+    )
+    assert torch.allclose(out, expected, atol=1e-5)
+    # a point sliding along x through the disc stays on its side: y never changes sign
+    path = torch.stack((torch.linspace(-7.0, 7.0, 57), torch.full((57,), 0.3)), -1)[None]
+    slid = push_out_of_discs(path, discs, 1.0, across=torch.tensor([0.0, 1.0]).expand(1, 57, 2))
+    assert bool((slid[0, :, 1] > 0).all())
+    assert float(torch.linalg.vector_norm(slid[0], dim=-1).min()) >= 6.0 - 1e-5
