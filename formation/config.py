@@ -116,8 +116,8 @@ class EnvConfig:
     last [ours]."""
     follower_slot_clearance: float = 0.0
     """When > 0, a follower whose slot lies inside a sensed obstacle disc, or within
-    ``vehicle_radius`` + this of its surface, tracks that slot pushed radially out of the disc
-    to that gap: its observation's slot error and its ``formation`` and ``in_slot`` terms use
+    ``vehicle_radius`` + this of its surface, tracks that slot pushed out of the disc to that
+    gap (radially, or as ``follower_slot_push_across`` says): its observation's slot error and its ``formation`` and ``in_slot`` terms use
     the pushed slot, in training and in evaluation alike. The env's ``("followers", "slot")``
     and ``("followers", "slot_error")``, and so every metric, keep the formation's own slot, m
     [ours; 0: SPEC.md §5 and §7 as written]."""
@@ -259,6 +259,10 @@ class EnvConfig:
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
             (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),
+            (
+                self.follower_slot_clearance > 0 or not self.follower_slot_push_across,
+                "follower_slot_push_across needs follower_slot_clearance > 0",
+            ),
             (self.leader_width_scale_max >= 1, "leader_width_scale_max must be >= 1"),
             (self.follower_clearance_distance > 0, "follower_clearance_distance must be > 0"),
             (self.leader_turn_weight >= 0, "leader_turn_weight must be >= 0"),

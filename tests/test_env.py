@@ -240,8 +240,10 @@ def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
     obs_across = td["followers", "observation"][0, 0, :2]
     assert torch.allclose(obs_across, torch.stack((forward, left)) / d, atol=1e-5)
     assert not torch.allclose(obs_across, obs[0, :2], atol=1e-3)
-    with pytest.raises(ValueError, match="follower_slot_clearance"):
+    with pytest.raises(ValueError, match="follower_slot_clearance must be >= 0"):
         EnvConfig(follower_slot_clearance=-1.0)
+    with pytest.raises(ValueError, match="follower_slot_push_across needs"):
+        EnvConfig(follower_slot_push_across=True)
 
 
 def test_same_seed_same_rollout_and_global_rng_untouched():

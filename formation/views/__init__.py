@@ -135,10 +135,10 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
     elif group == "followers":
         d_min = float(env.slot_distance.min()) * cfg.formation_scale_min
         err = 2.0 * math.sqrt(2.0) * p / d_min + 1.0  # |p* - p| <= |p_parent - p| + d
-        if cfg.follower_slot_clearance > 0:  # a pushed slot lies at most this far from p*
+        if cfg.follower_slot_clearance > 0:  # a pushed slot moves at most 2 (r + gap) from p*
             radius = max(cfg.max_obstacle_radius, float(env.obstacles[..., 2].max()))
             push = radius + cfg.vehicle_radius + cfg.follower_slot_clearance
-            err += push / d_min
+            err += 2.0 * push / d_min
         vmax = cfg.follower_max_speed
         s_lo = min(cfg.leader_speed, cfg.follower_min_speed)
         s_hi = max(cfg.leader_speed, cfg.follower_max_speed)
