@@ -117,10 +117,10 @@ class EnvConfig:
     follower_slot_clearance: float = 0.0
     """When > 0, a follower whose slot lies inside a sensed obstacle disc, or within
     ``vehicle_radius`` + this of its surface, tracks that slot pushed out of the disc to that
-    gap (radially, or as ``follower_slot_push_across`` says): its observation's slot error and its ``formation`` and ``in_slot`` terms use
-    the pushed slot, in training and in evaluation alike. The env's ``("followers", "slot")``
-    and ``("followers", "slot_error")``, and so every metric, keep the formation's own slot, m
-    [ours; 0: SPEC.md §5 and §7 as written]."""
+    gap (radially, or as ``follower_slot_push_across`` says): its observation's slot error and
+    its ``formation`` and ``in_slot`` terms use the pushed slot, in training and in evaluation
+    alike. The env's ``("followers", "slot")`` and ``("followers", "slot_error")``, and so
+    every metric, keep the formation's own slot, m [ours; 0: SPEC.md §5 and §7 as written]."""
     follower_slot_push_across: bool = False
     """With ``follower_slot_clearance``: push the slot out across its parent's heading (to the
     side of the disc's centre it lies on) instead of radially, so that a slot that runs
