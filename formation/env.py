@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -51,6 +52,23 @@ from formation.tree import Formation, FormationError, as_formation
 __all__ = ["FormationEnv"]
 
 GROUPS = ("leader", "followers")
+
+
+class SlotState(NamedTuple):
+    """The followers' slots and their errors, world frame, m (:meth:`FormationEnv._slot_state`)."""
+
+    slots: torch.Tensor
+    """``(B, N, 2)`` the formation's slots."""
+    offset: torch.Tensor
+    """``(B, N, 2)`` slot - position."""
+    error: torch.Tensor
+    """``(B, N)`` |slot - position|: what every metric reads."""
+    tracked_offset: torch.Tensor
+    """``(B, N, 2)`` tracked slot - position: what the follower sees and is paid for (the
+    slot pushed out of the discs it senses when ``follower_slot_clearance > 0``, else
+    ``offset`` itself)."""
+    tracked_error: torch.Tensor
+    """``(B, N)`` |tracked slot - position| (else ``error`` itself)."""
 
 
 class FormationEnv(EnvBase):
@@ -632,7 +650,7 @@ class FormationEnv(EnvBase):
             entered = self._entered_follower_only(old_pos, pos, offsets)
             penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         terms = self._reward_terms(
-            slot_state[4],
+            slot_state.tracked_error,
             before,
             after,
             reached,
@@ -800,19 +818,16 @@ class FormationEnv(EnvBase):
         obstacles: torch.Tensor,
         offsets: ObstacleOffsets,
         envs: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, ...]:
-        """``(slots, slot - position, |slot - position|, tracked - position, |tracked -
-        position|)``: ``(B, N, 2)``, ``(B, N, 2)``, ``(B, N)``, ``(B, N, 2)``, ``(B, N)``, world
-        frame, m. ``tracked`` is the slot each follower tracks: its slot pushed out of the
-        obstacles it senses when ``follower_slot_clearance > 0``, else the slot itself (the
-        same tensors). ``obstacles`` ``(B, M, 3)`` and ``offsets`` (:meth:`_obstacle_offsets`
-        of ``position``) belong to the same envs; other arguments as :meth:`formation_slots`."""
+    ) -> SlotState:
+        """The followers' :class:`SlotState`. ``obstacles`` ``(B, M, 3)`` and ``offsets``
+        (:meth:`_obstacle_offsets` of ``position``) belong to the same envs; other arguments as
+        :meth:`formation_slots`."""
         cfg = self.config
         slots = self.formation_slots(position, heading, envs)
         offset = slots - position[:, 1:]
         error = planar_norm(offset)
         if cfg.follower_slot_clearance <= 0:
-            return slots, offset, error, offset, error
+            return SlotState(slots, offset, error, offset, error)
         radius = obstacles[:, None, :, 2]
         sensed = offsets.distance[:, 1:] - radius < cfg.sensing_range
         gap = cfg.vehicle_radius + cfg.follower_slot_clearance
@@ -821,7 +836,7 @@ class FormationEnv(EnvBase):
             angle = _of_parents(heading, self._parents(envs), self.parent_index) + math.pi / 2
             across = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
         tracked = push_out_of_discs(slots, obstacles, gap, sensed, across) - position[:, 1:]
-        return slots, offset, error, tracked, planar_norm(tracked)
+        return SlotState(slots, offset, error, tracked, planar_norm(tracked))
 
     def formation_slots(
         self,
@@ -850,7 +865,7 @@ class FormationEnv(EnvBase):
         vehicle_event: torch.Tensor,
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
-        slot_state: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        slot_state: SlotState | None = None,
         obstacle_block: torch.Tensor | None = None,
         pairwise: tuple[torch.Tensor, torch.Tensor] | None = None,
         envs: torch.Tensor | None = None,
@@ -873,7 +888,11 @@ class FormationEnv(EnvBase):
             offsets = self._obstacle_offsets(pos, obstacles)
             obstacle_block = sense_obstacles(pos, heading, obstacles, cfg, offsets)[0]
             slot_state = self._slot_state(pos, heading, obstacles, offsets, envs)
-        slots, _, slot_error, tracked_vec, _ = slot_state
+        slots, slot_error, tracked_vec = (
+            slot_state.slots,
+            slot_state.error,
+            slot_state.tracked_offset,
+        )
         leader_obs = leader_observation(
             pos[:, :1],
             heading[:, :1],
