@@ -125,6 +125,12 @@ class EnvConfig:
     """With ``follower_slot_clearance``: push the slot out across its parent's heading (to the
     side of the disc's centre it lies on) instead of radially, so that a slot that runs
     through a disc slides round its edge on that side and never jumps to the far side [ours]."""
+    follower_near_field_scale: float = 0.0
+    """When > 0, followers also see, last in their observation, ``exp(-gap / this)`` for each
+    sensed obstacle (gap: from the follower's disc to the obstacle's surface) and for each
+    sensed vehicle (gap: between the two vehicles' discs), nearest first, 0 where nothing is
+    sensed: a fine-grained view of the last metres before a contact that the / sensing_range
+    features barely resolve, m [ours; 0: SPEC.md §5 as written]."""
     follower_sees_walls: bool = False
     """Followers also sense the map's edge, last in their observation: for the nearest vertical
     and the nearest horizontal edge, the nearest point of that edge in the body frame / range
@@ -259,6 +265,7 @@ class EnvConfig:
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
             (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),
+            (self.follower_near_field_scale >= 0, "follower_near_field_scale must be >= 0"),
             (
                 self.follower_slot_clearance > 0 or not self.follower_slot_push_across,
                 "follower_slot_push_across needs follower_slot_clearance > 0",

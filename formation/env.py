@@ -33,6 +33,7 @@ from formation.observations import (
     follower_observation_size,
     leader_observation,
     leader_observation_size,
+    near_field_features,
     neighbour_features,
     obstacle_offsets,
     pairwise_offsets,
@@ -906,6 +907,10 @@ class FormationEnv(EnvBase):
             turn_rate[:, :1],
         )
         turn_fraction = turn_rate / self.max_turn_rate  # (B, n), each vehicle's last omega / limit
+        neighbour_block = neighbour_features(pos, heading, cfg, pairwise)
+        near_field = None
+        if cfg.follower_near_field_scale > 0:
+            near_field = near_field_features(obstacle_block[:, 1:], neighbour_block, cfg)
         follower_obs = follower_observation(
             tracked_vec,
             heading[:, 1:],
@@ -915,10 +920,11 @@ class FormationEnv(EnvBase):
             _of_parents(turn_fraction, parents, idx),
             distance,
             obstacle_block[:, 1:],
-            neighbour_features(pos, heading, cfg, pairwise),
+            neighbour_block,
             cfg,
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
             turn_fraction[:, 1:] if cfg.follower_sees_turn_rate else None,
+            near_field,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)

@@ -22,6 +22,7 @@ __all__ = [
     "sense_obstacles",
     "neighbour_features",
     "wall_features",
+    "near_field_features",
     "leader_observation",
     "follower_observation",
     "leader_observation_size",
@@ -59,6 +60,11 @@ def follower_observation_size(config: EnvConfig) -> int:
         + NEIGHBOUR_FEATURES * config.num_sensed_neighbours
         + (WALL_FEATURES if config.follower_sees_walls else 0)
         + int(config.follower_sees_turn_rate)
+        + (
+            config.num_sensed_obstacles + config.num_sensed_neighbours
+            if config.follower_near_field_scale > 0
+            else 0
+        )
     )
 
 
@@ -233,6 +239,33 @@ def wall_features(position: torch.Tensor, heading: torch.Tensor, config: EnvConf
     )
 
 
+def near_field_features(
+    obstacle_block: torch.Tensor, neighbour_block: torch.Tensor, config: EnvConfig
+) -> torch.Tensor:
+    """``exp(-gap / follower_near_field_scale)`` for each sensed obstacle and vehicle.
+
+    The gaps are read back from the blocks, so the features follow their order (nearest
+    first): to an obstacle, its surface distance - vehicle_radius; to a vehicle, the distance
+    between the two positions - 2 vehicle_radius; clamped at 0 (touching or inside: 1).
+
+    Args:
+        obstacle_block: ``(B, N, 4 K)`` (:func:`obstacle_features`).
+        neighbour_block: ``(B, N, 3 K')`` (:func:`neighbour_features`).
+
+    Returns:
+        ``(B, N, K + K')``: the K obstacles, then the K' vehicles; 0 where nothing is sensed.
+    """
+    rng, r, s = config.sensing_range, config.vehicle_radius, config.follower_near_field_scale
+    k, k2 = config.num_sensed_obstacles, config.num_sensed_neighbours
+    surface = obstacle_block[..., 2 * k : 3 * k]  # / range; 1: nothing sensed
+    distance = neighbour_block[..., 2 * k2 : 3 * k2]
+    gap = torch.cat(
+        ((surface * rng - r).clamp_min(0.0), (distance * rng - 2 * r).clamp_min(0.0)), -1
+    )
+    sensed = torch.cat((surface, distance), -1) < 1.0
+    return torch.exp(-gap / s) * sensed
+
+
 def leader_observation(
     position: torch.Tensor,
     heading: torch.Tensor,
@@ -292,12 +325,14 @@ def follower_observation(
     config: EnvConfig,
     wall_block: torch.Tensor | None = None,
     turn_fraction: torch.Tensor | None = None,
+    near_field_block: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
     block, the neighbour block, when ``slot_error_scale > 0`` ``tanh(error /
     slot_error_scale)`` in the body frame, when ``follower_sees_walls`` the wall block and,
-    when ``follower_sees_turn_rate``, its own last turn rate / its limit.
+    when ``follower_sees_turn_rate``, its own last turn rate / its limit and, when
+    ``follower_near_field_scale > 0``, the near-field block.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
@@ -307,6 +342,8 @@ def follower_observation(
             ``config.follower_sees_walls``.
         turn_fraction: ``(B, N)`` the follower's own last turn rate / its limit, required when
             ``config.follower_sees_turn_rate``.
+        near_field_block: ``(B, N, K + K')`` (:func:`near_field_features`), required when
+            ``config.follower_near_field_scale > 0``.
 
     Returns:
         ``(B, N, follower_observation_size(config))``.
@@ -339,4 +376,8 @@ def follower_observation(
         if turn_fraction is None:
             raise ValueError("config.follower_sees_turn_rate needs the turn_fraction")
         parts.append(turn_fraction.unsqueeze(-1))
+    if config.follower_near_field_scale > 0:
+        if near_field_block is None:
+            raise ValueError("config.follower_near_field_scale needs the near_field_block")
+        parts.append(near_field_block)
     return torch.cat(parts, dim=-1)

@@ -246,6 +246,30 @@ def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
         EnvConfig(follower_slot_push_across=True)
 
 
+def test_follower_near_field_block_reads_the_gaps_to_discs_and_vehicles():
+    start = FormationEnv("paper-3", obstacles=[]).reset()["followers", "position"][0, 0]
+    disc = (float(start[0]) - 9.0, float(start[1]), 4.0)  # its surface 5 m west of follower 0
+    plain = FormationEnv("paper-3", obstacles=[disc])
+    near = FormationEnv(
+        "paper-3", obstacles=[disc], config=EnvConfig(follower_near_field_scale=8.0)
+    )
+    td_plain, td = plain.reset(), near.reset()
+    k, k2 = near.config.num_sensed_obstacles, near.config.num_sensed_neighbours
+    obs, obs_plain = td["followers", "observation"][0], td_plain["followers", "observation"][0]
+    assert obs.shape[-1] == obs_plain.shape[-1] + k + k2
+    assert torch.equal(obs[:, : obs_plain.shape[-1]], obs_plain)  # appended last
+    pos = torch.cat((td["leader", "position"][0], td["followers", "position"][0]))
+    r = near.config.vehicle_radius
+    for j in range(2):  # each follower: the disc, then its two nearest vehicles
+        p = pos[j + 1]
+        to_disc = float(torch.linalg.vector_norm(p - torch.tensor(disc[:2]))) - disc[2] - r
+        others = torch.linalg.vector_norm(pos - p, dim=-1)
+        others = others[torch.arange(3) != j + 1].sort().values - 2 * r
+        expected = [math.exp(-to_disc / 8.0), 0.0, 0.0, 0.0, *torch.exp(-others / 8.0).tolist()]
+        assert obs[j, -(k + k2) :].tolist() == pytest.approx(expected, abs=1e-5)
+    assert float(obs[0, -(k + k2)]) == pytest.approx(math.exp(-(5.0 - r) / 8.0), abs=1e-5)
+
+
 def test_same_seed_same_rollout_and_global_rng_untouched():
     torch.manual_seed(0)
     before = torch.get_rng_state()

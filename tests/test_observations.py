@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from formation.config import EnvConfig
-from formation.observations import neighbour_features, obstacle_features, wall_features
+from formation.observations import (
+    near_field_features,
+    neighbour_features,
+    obstacle_features,
+    wall_features,
+)
 from formation.scenario import INACTIVE
 
 CFG = EnvConfig()
@@ -115,3 +120,25 @@ def test_wall_block_in_a_hand_made_scene():
         [0.0, 0.0, 0.0, 0.0, 1.0, 1.0],
     ]
     np.testing.assert_allclose(block[0].numpy(), expected, atol=1e-6)
+
+
+def test_near_field_block_in_a_hand_made_scene():
+    """exp(-gap / 10 m) to the disc's surface and to the other vehicles' discs, nearest first."""
+    cfg = EnvConfig(follower_near_field_scale=10.0)
+    # vehicle 1 (a follower) at the origin heading east; vehicle 0 12 m north of it, vehicle
+    # 2 inside its disc (1.5 m east); a 5 m disc whose surface is 14 m west, one out of range
+    pos = torch.tensor([[[0.0, 12.0], [0.0, 0.0], [1.5, 0.0]]])
+    heading = torch.zeros(1, 3)
+    obstacles = torch.tensor([[[-19.0, 0.0, 5.0], [300.0, 0.0, 10.0]]])
+    block = near_field_features(
+        obstacle_features(pos, heading, obstacles, cfg)[:, 1:],
+        neighbour_features(pos, heading, cfg),
+        cfg,
+    )
+    assert block.shape == (1, 2, cfg.num_sensed_obstacles + cfg.num_sensed_neighbours)
+    r = cfg.vehicle_radius
+    # follower 1: the disc at 14 - r; then nothing; vehicle 2 touching (gap 0); vehicle 0 at 12 - 2r
+    expected = [math.exp(-(14.0 - r) / 10.0), 0.0, 0.0, 0.0, 1.0, math.exp(-(12.0 - 2 * r) / 10.0)]
+    np.testing.assert_allclose(block[0, 0].numpy(), expected, atol=1e-6)
+    with pytest.raises(ValueError, match="follower_near_field_scale must be >= 0"):
+        EnvConfig(follower_near_field_scale=-1.0)

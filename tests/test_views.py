@@ -188,6 +188,7 @@ OPTIONS = dict(
     follower_sees_walls=True,
     follower_sees_turn_rate=True,
     follower_slot_clearance=4.0,
+    follower_near_field_scale=10.0,
 )
 
 

@@ -158,6 +158,9 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         if cfg.follower_sees_turn_rate:  # omega / follower_max_turn_rate; omega is clipped
             low += [-1.0]
             high += [1.0]
+        if cfg.follower_near_field_scale > 0:  # exp(-gap / scale), K obstacles and K' vehicles
+            low += [0.0] * (cfg.num_sensed_obstacles + k)
+            high += [1.0] * (cfg.num_sensed_obstacles + k)
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]
