@@ -101,6 +101,11 @@ class EnvConfig:
     slot_error_scale: float = 0.0
     """When > 0, followers also see tanh(slot error in body frame / this), m: a fine-grained
     view of small errors that the error / d features barely resolve [ours]."""
+    slot_error_wide_scale: float = 0.0
+    """When > 0, followers also see tanh(slot error in body frame / this), last in their
+    observation: errors of tens of metres in metres, not as the share of d that the error / d
+    features give (a follower 80 m from its parent and 30 m behind its slot reads 0.375
+    there), m [ours]."""
     leader_sees_half_width: bool = False
     """Append the formation's half-width / sensing_range to the leader's observation [ours]."""
     leader_sees_radius: bool = False
@@ -266,6 +271,7 @@ class EnvConfig:
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
             (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),
             (self.follower_near_field_scale >= 0, "follower_near_field_scale must be >= 0"),
+            (self.slot_error_wide_scale >= 0, "slot_error_wide_scale must be >= 0"),
             (
                 self.follower_slot_clearance > 0 or not self.follower_slot_push_across,
                 "follower_slot_push_across needs follower_slot_clearance > 0",

@@ -65,6 +65,7 @@ def follower_observation_size(config: EnvConfig) -> int:
             if config.follower_near_field_scale > 0
             else 0
         )
+        + (2 if config.slot_error_wide_scale > 0 else 0)
     )
 
 
@@ -332,7 +333,8 @@ def follower_observation(
     block, the neighbour block, when ``slot_error_scale > 0`` ``tanh(error /
     slot_error_scale)`` in the body frame, when ``follower_sees_walls`` the wall block and,
     when ``follower_sees_turn_rate``, its own last turn rate / its limit and, when
-    ``follower_near_field_scale > 0``, the near-field block.
+    ``follower_near_field_scale > 0``, the near-field block and, when ``slot_error_wide_scale >
+    0``, ``tanh(error / slot_error_wide_scale)`` in the body frame.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
@@ -380,4 +382,9 @@ def follower_observation(
         if near_field_block is None:
             raise ValueError("config.follower_near_field_scale needs the near_field_block")
         parts.append(near_field_block)
+    if config.slot_error_wide_scale > 0:
+        parts += [
+            torch.tanh(forward / config.slot_error_wide_scale).unsqueeze(-1),
+            torch.tanh(left / config.slot_error_wide_scale).unsqueeze(-1),
+        ]
     return torch.cat(parts, dim=-1)

@@ -270,6 +270,24 @@ def test_follower_near_field_block_reads_the_gaps_to_discs_and_vehicles():
     assert float(obs[0, -(k + k2)]) == pytest.approx(math.exp(-(5.0 - r) / 8.0), abs=1e-5)
 
 
+def test_slot_error_wide_scale_appends_the_error_in_metres_at_that_scale():
+    plain = FormationEnv("paper-5", num_envs=4, seed=2, slot_error_scale=2.0)
+    wide = FormationEnv(
+        "paper-5", num_envs=4, seed=2, slot_error_scale=2.0, slot_error_wide_scale=20.0
+    )
+    td_plain, td = plain.reset(), wide.reset()
+    for _ in range(5):  # full turns at full throttle, so that the errors grow
+        td = wide.step(td.update(act(wide, 1.0, [1.0, 1.0])))["next"]
+    obs = td["followers", "observation"]
+    error = obs[..., :2] * wide.slot_distance.view(1, -1, 1)  # body frame, m
+    assert torch.allclose(obs[..., -2:], torch.tanh(error / 20.0), atol=1e-6)
+    assert torch.allclose(obs[..., 29:31], torch.tanh(error / 2.0), atol=1e-6)
+    assert obs.shape[-1] == td_plain["followers", "observation"].shape[-1] + 2
+    assert float(error.abs().max()) > 20.0  # the wide features are not all saturated or zero
+    with pytest.raises(ValueError, match="slot_error_wide_scale must be >= 0"):
+        EnvConfig(slot_error_wide_scale=-2.0)
+
+
 def test_same_seed_same_rollout_and_global_rng_untouched():
     torch.manual_seed(0)
     before = torch.get_rng_state()

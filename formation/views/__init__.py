@@ -161,6 +161,9 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         if cfg.follower_near_field_scale > 0:  # exp(-gap / scale), K obstacles and K' vehicles
             low += [0.0] * (cfg.num_sensed_obstacles + k)
             high += [1.0] * (cfg.num_sensed_obstacles + k)
+        if cfg.slot_error_wide_scale > 0:  # tanh of the slot error at the wide scale
+            low += [-1.0, -1.0]
+            high += [1.0, 1.0]
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]
