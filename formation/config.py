@@ -119,6 +119,12 @@ class EnvConfig:
     follower_sees_turn_rate: bool = False
     """Append the follower's own current turn rate / follower_max_turn_rate to its observation,
     last [ours]."""
+    follower_sees_slot_velocity: bool = False
+    """Append the velocity of the follower's slot relative to its own, in its body frame /
+    follower_max_speed, last: the slot moves with its parent's velocity plus the parent's turn
+    rate times the slot offset (which a follower that knows its slot's distance and bearing can
+    compute), so a follower need not infer from its parent's motion how fast its own slot moves
+    [ours]."""
     follower_slot_clearance: float = 0.0
     """When > 0, a follower whose slot lies inside a sensed obstacle disc, or within
     ``vehicle_radius`` + this of its surface, tracks that slot pushed out of the disc to that

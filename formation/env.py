@@ -861,6 +861,29 @@ class FormationEnv(EnvBase):
         offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
         return _of_parents(position, parents, idx) + distance.unsqueeze(-1) * offset
 
+    def slot_velocity(self, envs: torch.Tensor | None = None) -> torch.Tensor:
+        """The followers' slots' velocity from their parents' motion, ``(B, N, 2)`` world frame,
+        m/s: the parent's velocity plus its last turn rate times the slot offset turned by 90
+        degrees (the time derivative of :meth:`formation_slots` at constant parent speed and
+        turn rate); of the envs ``envs`` (indices) only if given."""
+        heading, speed, turn_rate = self.heading, self.speed, self.turn_rate
+        bearing, distance = self._slot_bearing, self._slot_distance
+        if envs is not None:
+            heading, speed, turn_rate = heading[envs], speed[envs], turn_rate[envs]
+            bearing, distance = bearing[envs], distance[envs]
+        parents, idx = self._parents(envs), self.parent_index
+        parent_heading = _of_parents(heading, parents, idx)
+        parent_speed = _of_parents(speed, parents, idx)
+        swing = _of_parents(turn_rate, parents, idx) * distance  # m/s across the offset
+        angle = parent_heading + bearing
+        return torch.stack(
+            (
+                parent_speed * torch.cos(parent_heading) - swing * torch.sin(angle),
+                parent_speed * torch.sin(parent_heading) + swing * torch.cos(angle),
+            ),
+            dim=-1,
+        )
+
     def _observe(
         self,
         vehicle_event: torch.Tensor,
@@ -925,6 +948,7 @@ class FormationEnv(EnvBase):
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
             turn_fraction[:, 1:] if cfg.follower_sees_turn_rate else None,
             near_field,
+            self.slot_velocity(envs) if cfg.follower_sees_slot_velocity else None,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)

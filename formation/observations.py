@@ -66,6 +66,7 @@ def follower_observation_size(config: EnvConfig) -> int:
             else 0
         )
         + (2 if config.slot_error_wide_scale > 0 else 0)
+        + (2 if config.follower_sees_slot_velocity else 0)
     )
 
 
@@ -327,6 +328,7 @@ def follower_observation(
     wall_block: torch.Tensor | None = None,
     turn_fraction: torch.Tensor | None = None,
     near_field_block: torch.Tensor | None = None,
+    slot_velocity: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Follower: slot error ``p* - p`` in the body frame / d, sin and cos of ``psi_P - psi``,
     ``(v_P - v) / v_max``, ``v / v_max``, the parent's last turn rate / its limit, the obstacle
@@ -334,7 +336,9 @@ def follower_observation(
     slot_error_scale)`` in the body frame, when ``follower_sees_walls`` the wall block and,
     when ``follower_sees_turn_rate``, its own last turn rate / its limit and, when
     ``follower_near_field_scale > 0``, the near-field block and, when ``slot_error_wide_scale >
-    0``, ``tanh(error / slot_error_wide_scale)`` in the body frame.
+    0``, ``tanh(error / slot_error_wide_scale)`` in the body frame and, when
+    ``follower_sees_slot_velocity``, the slot's velocity relative to the follower's in the body
+    frame / v_max.
 
     Args:
         slot_error_world: ``(B, N, 2)`` m; heading, speed, parent_heading, parent_speed,
@@ -346,6 +350,8 @@ def follower_observation(
             ``config.follower_sees_turn_rate``.
         near_field_block: ``(B, N, K + K')`` (:func:`near_field_features`), required when
             ``config.follower_near_field_scale > 0``.
+        slot_velocity: ``(B, N, 2)`` the slots' velocity, world frame, m/s, required when
+            ``config.follower_sees_slot_velocity``.
 
     Returns:
         ``(B, N, follower_observation_size(config))``.
@@ -387,4 +393,12 @@ def follower_observation(
             torch.tanh(forward / config.slot_error_wide_scale).unsqueeze(-1),
             torch.tanh(left / config.slot_error_wide_scale).unsqueeze(-1),
         ]
+    if config.follower_sees_slot_velocity:
+        if slot_velocity is None:
+            raise ValueError("config.follower_sees_slot_velocity needs the slot_velocity")
+        cos, sin = torch.cos(heading), torch.sin(heading)
+        forward_v, left_v = body_components(
+            slot_velocity[..., 0] - speed * cos, slot_velocity[..., 1] - speed * sin, cos, sin
+        )
+        parts += [(forward_v / vmax).unsqueeze(-1), (left_v / vmax).unsqueeze(-1)]
     return torch.cat(parts, dim=-1)

@@ -288,6 +288,34 @@ def test_slot_error_wide_scale_appends_the_error_in_metres_at_that_scale():
         EnvConfig(slot_error_wide_scale=-2.0)
 
 
+def test_follower_slot_velocity_is_the_slots_motion_relative_to_the_follower():
+    env = FormationEnv("paper-9", num_envs=3, seed=4, follower_sees_slot_velocity=True)
+    td = env.reset()
+    # gentle constant turns at constant speeds: the slots move as the feature says
+    turns = torch.tensor([0.1, -0.05, 0.08, 0.0, -0.1, 0.06, 0.02, -0.03])
+    action = act(env, 0.2, torch.stack((turns, torch.zeros(8)), -1))
+    td = env.step(td.update(action))["next"]
+    before = env.formation_slots()
+    predicted = env.slot_velocity()
+    obs = td["followers", "observation"]
+    after_td = env.step(td.update(action))["next"]
+    moved = (env.formation_slots() - before) / env.config.dt  # m/s, world frame
+    # the step's mean velocity: the mean of the two ends' (the headings turn within a step)
+    assert torch.allclose((predicted + env.slot_velocity()) / 2, moved, atol=0.05)
+    assert not torch.allclose(predicted, env.slot_velocity(), atol=0.05)
+    heading, speed = td["followers", "heading"], td["followers", "speed"]
+    if heading.dim() == 3:
+        heading, speed = heading[..., 0], speed[..., 0]
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    rel = predicted - speed.unsqueeze(-1) * torch.stack((cos, sin), -1)
+    forward = rel[..., 0] * cos + rel[..., 1] * sin
+    left = -rel[..., 0] * sin + rel[..., 1] * cos
+    vmax = env.config.follower_max_speed
+    assert torch.allclose(obs[..., -2:], torch.stack((forward, left), -1) / vmax, atol=1e-5)
+    assert float(obs[..., -1].abs().max()) > 0.01  # the turns move the slots sideways
+    assert after_td["followers", "observation"].shape[-1] == obs.shape[-1]
+
+
 def test_same_seed_same_rollout_and_global_rng_untouched():
     torch.manual_seed(0)
     before = torch.get_rng_state()

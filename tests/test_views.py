@@ -190,6 +190,7 @@ OPTIONS = dict(
     follower_slot_clearance=4.0,
     follower_near_field_scale=10.0,
     slot_error_wide_scale=20.0,
+    follower_sees_slot_velocity=True,
 )
 
 

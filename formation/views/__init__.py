@@ -164,6 +164,12 @@ def observation_bounds(env, group: str) -> tuple[np.ndarray, np.ndarray]:
         if cfg.slot_error_wide_scale > 0:  # tanh of the slot error at the wide scale
             low += [-1.0, -1.0]
             high += [1.0, 1.0]
+        if cfg.follower_sees_slot_velocity:  # (v_slot - v) / vmax, |v_slot| <= v + omega d
+            d_max = float(env.slot_distance.max()) * cfg.formation_scale_max
+            turn = max(cfg.leader_max_turn_rate, cfg.follower_max_turn_rate)
+            rel = (2.0 * s_hi + turn * d_max) / vmax
+            low += [-rel, -rel]
+            high += [rel, rel]
     else:
         raise ValueError(f"group must be 'leader' or 'followers', got {group!r}")
     size = env.observation_spec[group, "observation"].shape[-1]
