@@ -314,6 +314,11 @@ def leader_observation(
     return torch.cat(parts, dim=-1)
 
 
+def _tanh_pair(forward: torch.Tensor, left: torch.Tensor, scale: float) -> list[torch.Tensor]:
+    """``tanh(forward / scale)`` and ``tanh(left / scale)``, each ``(..., 1)``; scale in m."""
+    return [torch.tanh(forward / scale).unsqueeze(-1), torch.tanh(left / scale).unsqueeze(-1)]
+
+
 def follower_observation(
     slot_error_world: torch.Tensor,
     heading: torch.Tensor,
@@ -372,10 +377,7 @@ def follower_observation(
     ]
     parts = [p.unsqueeze(-1) for p in parts] + [obstacle_block, neighbour_block]
     if config.slot_error_scale > 0:  # last, so that the other features keep their places
-        parts += [
-            torch.tanh(forward / config.slot_error_scale).unsqueeze(-1),
-            torch.tanh(left / config.slot_error_scale).unsqueeze(-1),
-        ]
+        parts += _tanh_pair(forward, left, config.slot_error_scale)
     if config.follower_sees_walls:
         if wall_block is None:
             raise ValueError("config.follower_sees_walls needs the wall_block")
@@ -389,10 +391,7 @@ def follower_observation(
             raise ValueError("config.follower_near_field_scale needs the near_field_block")
         parts.append(near_field_block)
     if config.slot_error_wide_scale > 0:
-        parts += [
-            torch.tanh(forward / config.slot_error_wide_scale).unsqueeze(-1),
-            torch.tanh(left / config.slot_error_wide_scale).unsqueeze(-1),
-        ]
+        parts += _tanh_pair(forward, left, config.slot_error_wide_scale)
     if config.follower_sees_slot_velocity:
         if slot_velocity is None:
             raise ValueError("config.follower_sees_slot_velocity needs the slot_velocity")
