@@ -863,25 +863,19 @@ class FormationEnv(EnvBase):
 
     def slot_velocity(self, envs: torch.Tensor | None = None) -> torch.Tensor:
         """The followers' slots' velocity from their parents' motion, ``(B, N, 2)`` world frame,
-        m/s: the parent's velocity plus its last turn rate times the slot offset turned by 90
-        degrees (the time derivative of :meth:`formation_slots` at constant parent speed and
-        turn rate); of the envs ``envs`` (indices) only if given."""
+        m/s (:func:`_slot_velocity`); of the envs ``envs`` (indices) only if given."""
         heading, speed, turn_rate = self.heading, self.speed, self.turn_rate
         bearing, distance = self._slot_bearing, self._slot_distance
         if envs is not None:
             heading, speed, turn_rate = heading[envs], speed[envs], turn_rate[envs]
             bearing, distance = bearing[envs], distance[envs]
         parents, idx = self._parents(envs), self.parent_index
-        parent_heading = _of_parents(heading, parents, idx)
-        parent_speed = _of_parents(speed, parents, idx)
-        swing = _of_parents(turn_rate, parents, idx) * distance  # m/s across the offset
-        angle = parent_heading + bearing
-        return torch.stack(
-            (
-                parent_speed * torch.cos(parent_heading) - swing * torch.sin(angle),
-                parent_speed * torch.sin(parent_heading) + swing * torch.cos(angle),
-            ),
-            dim=-1,
+        return _slot_velocity(
+            _of_parents(heading, parents, idx),
+            _of_parents(speed, parents, idx),
+            _of_parents(turn_rate, parents, idx),
+            distance,
+            bearing,
         )
 
     def _observe(
@@ -930,16 +924,24 @@ class FormationEnv(EnvBase):
             turn_rate[:, :1],
         )
         turn_fraction = turn_rate / self.max_turn_rate  # (B, n), each vehicle's last omega / limit
+        parent_heading = _of_parents(heading, parents, idx)
+        parent_speed = _of_parents(speed, parents, idx)
         neighbour_block = neighbour_features(pos, heading, cfg, pairwise)
-        near_field = None
+        near_field = slot_velocity = None
         if cfg.follower_near_field_scale > 0:
             near_field = near_field_features(obstacle_block[:, 1:], neighbour_block, cfg)
+        if cfg.follower_sees_slot_velocity:
+            bearing = self._slot_bearing if envs is None else self._slot_bearing[envs]
+            parent_turn = _of_parents(turn_rate, parents, idx)
+            slot_velocity = _slot_velocity(
+                parent_heading, parent_speed, parent_turn, distance, bearing
+            )
         follower_obs = follower_observation(
             tracked_vec,
             heading[:, 1:],
             speed[:, 1:],
-            _of_parents(heading, parents, idx),
-            _of_parents(speed, parents, idx),
+            parent_heading,
+            parent_speed,
             _of_parents(turn_fraction, parents, idx),
             distance,
             obstacle_block[:, 1:],
@@ -948,7 +950,7 @@ class FormationEnv(EnvBase):
             wall_features(pos[:, 1:], heading[:, 1:], cfg) if cfg.follower_sees_walls else None,
             turn_fraction[:, 1:] if cfg.follower_sees_turn_rate else None,
             near_field,
-            self.slot_velocity(envs) if cfg.follower_sees_slot_velocity else None,
+            slot_velocity,
         )
         ended = root_event != Event.NONE
         own = (vehicle_event > 0) & (vehicle_event != Event.TIME_LIMIT)
@@ -1023,6 +1025,32 @@ def _of_parents(
         return values.index_select(1, parent_index)
     index = parents.view(*parents.shape, *([1] * (values.dim() - 2)))
     return values.gather(1, index.expand(-1, -1, *values.shape[2:]))
+
+
+def _slot_velocity(
+    parent_heading: torch.Tensor,
+    parent_speed: torch.Tensor,
+    parent_turn_rate: torch.Tensor,
+    distance: torch.Tensor,
+    bearing: torch.Tensor,
+) -> torch.Tensor:
+    """The slots' velocity, ``(b, N, 2)`` world frame, m/s: the parent's velocity plus its turn
+    rate times the slot offset turned by 90 degrees, the time derivative of
+    :meth:`FormationEnv.formation_slots` at constant parent speed and turn rate.
+
+    Args:
+        parent_heading (rad), parent_speed (m/s), parent_turn_rate (rad/s): ``(b, N)`` each
+            follower's parent's; distance (m), bearing (rad): ``(b, N)`` its slot's.
+    """
+    swing = parent_turn_rate * distance  # m/s across the offset
+    angle = parent_heading + bearing
+    return torch.stack(
+        (
+            parent_speed * torch.cos(parent_heading) - swing * torch.sin(angle),
+            parent_speed * torch.sin(parent_heading) + swing * torch.cos(angle),
+        ),
+        dim=-1,
+    )
 
 
 def _closest_gap(points: torch.Tensor) -> torch.Tensor:

@@ -303,9 +303,7 @@ def test_follower_slot_velocity_is_the_slots_motion_relative_to_the_follower():
     # the step's mean velocity: the mean of the two ends' (the headings turn within a step)
     assert torch.allclose((predicted + env.slot_velocity()) / 2, moved, atol=0.05)
     assert not torch.allclose(predicted, env.slot_velocity(), atol=0.05)
-    heading, speed = td["followers", "heading"], td["followers", "speed"]
-    if heading.dim() == 3:
-        heading, speed = heading[..., 0], speed[..., 0]
+    heading, speed = td["followers", "heading"][..., 0], td["followers", "speed"][..., 0]
     cos, sin = torch.cos(heading), torch.sin(heading)
     rel = predicted - speed.unsqueeze(-1) * torch.stack((cos, sin), -1)
     forward = rel[..., 0] * cos + rel[..., 1] * sin
