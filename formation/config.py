@@ -92,6 +92,15 @@ class EnvConfig:
     sideways by about ``R`` times it, so this bounds that slot's acceleration, m/s^2; the
     action then sets the turn rate the leader steers toward [ours; 0: SPEC.md §3, any turn
     rate at any step]."""
+    follower_parent_turn_speed: float = 0.0
+    """When > 0, a follower with followers of its own turns at most ``this / r`` rad/s, r the
+    largest distance from it to one of its descendants' slots in the episode's formation (m;
+    :func:`~formation.tree.subtree_radius`): its heading swings move those slots at about
+    omega r, kept under this speed, m/s. The action still maps +-1 to +-follower_max_turn_rate
+    and is clipped to the cap, so that small commands turn every follower alike. A follower
+    without followers (every follower of paper-3) keeps follower_max_turn_rate. The classical
+    controller caps itself the same way, 20 m/s by default (its ``parent_turn_speed``) [ours; 0:
+    SPEC.md §3, every follower's full turn rate]."""
 
     # Sensing (§5)
     sensing_range: float = 100.0
@@ -298,6 +307,7 @@ class EnvConfig:
                 "margin: leader_turn_speed_fraction * follower_max_speed > leader_speed",
             ),
             (self.leader_slot_accel >= 0, "leader_slot_accel must be >= 0"),
+            (self.follower_parent_turn_speed >= 0, "follower_parent_turn_speed must be >= 0"),
             (
                 0 < self.leader_min_turn_range <= self.leader_max_turn_rate,
                 "need 0 < leader_min_turn_range <= leader_max_turn_rate",

@@ -51,7 +51,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from formation.config import EnvConfig
 from formation.dynamics import wrap_angle
-from formation.tree import Formation, as_formation
+from formation.tree import Formation, as_formation, subtree_radius
 
 __all__ = ["ClassicalController", "free_heading"]
 
@@ -522,17 +522,7 @@ class ClassicalController(TensorDictModuleBase):
         """``(N,)`` every follower's turn-rate cap, rad/s: ``parent_turn_speed`` over the largest
         nominal distance from it to one of its descendants (the env's limit for a leaf)."""
         f, cfg = self.formation, self.config
-        n = f.num_vehicles
-        parent = torch.cat((torch.zeros(1, dtype=torch.long), f.parent_index))  # leader: itself
-        ancestor = torch.zeros(n, n, dtype=torch.bool)  # ancestor[i, k]: k is above i
-        node = torch.arange(n)
-        for _ in range(f.depth):  # tree levels, not vehicles
-            node = parent[node]
-            ancestor[torch.arange(n), node] = True
-        ancestor[0] = False
-        offsets = f.nominal_offsets()
-        gap = torch.cdist(offsets, offsets)  # gap[i, k]
-        radius = torch.where(ancestor, gap, torch.zeros_like(gap)).amax(0)  # per ancestor k
+        radius = subtree_radius(f.nominal_offsets()[None], f.parent_index[None], f.depth)[0]
         cap = self.parent_turn_speed / radius[1:].clamp_min(1e-6)
         return cap.clamp(max=cfg.follower_max_turn_rate)
 
@@ -767,8 +757,10 @@ class ClassicalController(TensorDictModuleBase):
         push = ((self.neighbour_range - dist) / self.neighbour_range).clamp_min(0.0) * not_self
         return (self.neighbour_gain * push * sep / dist.clamp_min(1e-3)).sum(-2)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        cfg = self.config
+    def _state(self, tensordict: TensorDictBase):
+        """``(position (B, n, 2), heading (B, n), speed (B, n), obstacles (B, M, 3), parent_turn
+        (B, N), last_leader_turn (B, 1))`` from an env's output: every vehicle, the leader first,
+        world frame, m, rad, m/s, rad/s."""
         lp = tensordict.get(("leader", "position"))
         fp = tensordict.get(("followers", "position"))
         position = torch.cat((lp, fp), dim=-2)
@@ -778,30 +770,40 @@ class ClassicalController(TensorDictModuleBase):
         speed = torch.cat(
             (tensordict.get(("leader", "speed")), tensordict.get(("followers", "speed"))), -2
         )[..., 0]
-        slot = tensordict.get(("followers", "slot"))
-        batch = position.shape[0]
-        obstacles = self.obstacles(batch, position)
+        obstacles = self.obstacles(position.shape[0], position)
         frac = tensordict.get(("followers", "observation"))[..., PARENT_TURN_INDEX]
         parent_turn = frac * self.parent_turn_limit.to(frac)
         last_leader_turn = parent_turn[:, self._leader_child : self._leader_child + 1]
+        return position, heading, speed, obstacles, parent_turn, last_leader_turn
+
+    def follower_actions(self, tensordict: TensorDictBase, state=None) -> torch.Tensor:
+        """The followers' actions, ``(B, N, 2)`` = (omega / follower_max_turn_rate, a /
+        follower_max_accel) in [-1, 1], from an env's output (``state``: its :meth:`_state`, if
+        already read)."""
+        cfg = self.config
+        position, heading, speed, obstacles, parent_turn, last_leader_turn = (
+            state if state is not None else self._state(tensordict)
+        )
         if self.turn_feedforward == "leader":
             lim = self.leader_turn_limit
             parent_turn = last_leader_turn.clamp(-lim, lim).expand_as(parent_turn)
         elif self.turn_feedforward == "none":
             parent_turn = torch.zeros_like(parent_turn)
+        omega, accel = self.follower_controls(
+            position, heading, speed, tensordict.get(("followers", "slot")), parent_turn, obstacles
+        )
+        return torch.stack(
+            (omega / cfg.follower_max_turn_rate, accel / cfg.follower_max_accel), dim=-1
+        ).clamp(-1, 1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = self._state(tensordict)
+        position, heading, _, obstacles, _, last_leader_turn = state
         omega_l = self.leader_turn_rate(
             position[:, :1], heading[:, :1], obstacles, last_leader_turn
-        )
-        omega_f, accel_f = self.follower_controls(
-            position, heading, speed, slot, parent_turn, obstacles
         )
         tensordict.set(
             ("leader", "action"), (omega_l / self.leader_action_scale).clamp(-1, 1).unsqueeze(-1)
         )
-        tensordict.set(
-            ("followers", "action"),
-            torch.stack(
-                (omega_f / cfg.follower_max_turn_rate, accel_f / cfg.follower_max_accel), dim=-1
-            ).clamp(-1, 1),
-        )
+        tensordict.set(("followers", "action"), self.follower_actions(tensordict, state))
         return tensordict

@@ -48,7 +48,7 @@ from formation.scenario import (
     sample_layouts,
     validation_bank,
 )
-from formation.tree import Formation, FormationError, as_formation
+from formation.tree import Formation, FormationError, as_formation, subtree_radius
 
 __all__ = ["FormationEnv"]
 
@@ -272,12 +272,19 @@ class FormationEnv(EnvBase):
 
     def _set_turn_range(self) -> None:
         """``_turn_range`` ``(B, n)``: every vehicle's largest turn rate in the current episodes,
-        rad/s (the leader's follows its formation's radius when the config says so), and
-        ``_action_scale`` ``(B, n)``: its turn rate per unit of action."""
+        rad/s (the leader's follows its formation's radius, and a follower with followers is
+        capped by its subtree's reach, when the config says so), and ``_action_scale``
+        ``(B, n)``: its turn rate per unit of action."""
         cfg = self.config
         followers = self.max_turn_rate[1:].expand(self.num_envs, -1)
         leader = cfg.leader_turn_range(self._radius).unsqueeze(-1)  # (B, 1)
-        self._turn_range = torch.cat((leader, followers), dim=-1)
+        capped = followers
+        if cfg.follower_parent_turn_speed > 0:
+            offsets = self._offsets(self._slot_distance, self._slot_bearing, self._parents())
+            reach = subtree_radius(offsets, self._parent, self._depth)[:, 1:]  # (B, N), m
+            cap = cfg.follower_parent_turn_speed / reach.clamp_min(1e-6)
+            capped = torch.where(reach > 0, torch.minimum(followers, cap), followers)
+        self._turn_range = torch.cat((leader, capped), dim=-1)
         scale = cfg.leader_action_scale(self._radius).unsqueeze(-1)
         self._action_scale = torch.cat((scale, followers), dim=-1)  # rad/s per unit action
         # the leader's largest change of turn rate in one step, rad/s (B, 1)
@@ -597,7 +604,7 @@ class FormationEnv(EnvBase):
         # Scale [-1, 1] actions to physical controls for all vehicles at once: (B, n).
         frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
         accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
-        if cfg.leader_turn_range_clips:
+        if cfg.leader_turn_range_clips or cfg.follower_parent_turn_speed > 0:
             omega = torch.minimum(
                 torch.maximum(frac * self._action_scale, -self._turn_range), self._turn_range
             )

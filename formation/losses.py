@@ -7,7 +7,9 @@ tanh: its action stays at the end of the range whatever the critic says. Adding
 ends (the recipe's ``loss.preactivation_weight.<group>``, docs/training.md).
 
 The penalty reads the pre-tanh output of the actor forward pass that ``DDPGLoss.loss_actor``
-already makes, so it costs no second forward pass.
+already makes, so it costs no second forward pass. The same pass gives the action for the
+optional teacher term, ``teacher_weight × mean((action - teacher action)²)``, the teacher's
+action stored with each transition (``loss.teacher_weight``, :mod:`formation.teacher`).
 """
 
 from __future__ import annotations
@@ -32,11 +34,15 @@ class PreactivationPenaltyDDPGLoss(DDPGLoss):
         preactivation_key: where ``actor_network`` writes its pre-tanh output.
         preactivation_weight: the penalty's weight, ``>= 0``; 0 gives ``DDPGLoss``'s actor loss
             unchanged.
+        teacher_key: where each sampled transition holds the teacher's action (the shape of the
+            actor's action); None: no teacher term.
+        teacher_weight: the teacher term's weight, ``>= 0`` (``> 0`` needs ``teacher_key``).
         **kwargs: passed to ``DDPGLoss`` (``delay_actor``, ``delay_value``, ...).
 
     The loss's output gains ``loss_preactivation``: the (detached) mean square of the pre-tanh
     output on the batch, whatever the weight; the mean runs over every element (batch, agents,
-    action dimensions). ``loss_actor`` already includes the weighted penalty.
+    action dimensions); with a ``teacher_key``, also ``loss_teacher``, the (detached) mean square
+    of action minus teacher action. ``loss_actor`` already includes both weighted terms.
     """
 
     def __init__(
@@ -46,10 +52,16 @@ class PreactivationPenaltyDDPGLoss(DDPGLoss):
         *,
         preactivation_key: NestedKey,
         preactivation_weight: float,
+        teacher_key: NestedKey | None = None,
+        teacher_weight: float = 0.0,
         **kwargs,
     ) -> None:
         if not preactivation_weight >= 0:  # also rejects NaN
             raise ValueError(f"preactivation_weight must be >= 0, got {preactivation_weight}")
+        if not teacher_weight >= 0:
+            raise ValueError(f"teacher_weight must be >= 0, got {teacher_weight}")
+        if teacher_weight > 0 and teacher_key is None:
+            raise ValueError("teacher_weight > 0 needs a teacher_key")
         if preactivation_key not in actor_network.out_keys:
             raise ValueError(
                 f"the actor writes no {preactivation_key!r}; its outputs are "
@@ -58,6 +70,9 @@ class PreactivationPenaltyDDPGLoss(DDPGLoss):
         super().__init__(actor_network, value_network, **kwargs)
         self.preactivation_key = preactivation_key
         self.preactivation_weight = float(preactivation_weight)
+        self.teacher_key = teacher_key
+        self.teacher_weight = float(teacher_weight)
+        self._action_key = actor_network.out_keys[-1]
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``DDPGLoss.loss_actor`` plus the weighted penalty, with ``loss_preactivation``."""
@@ -77,4 +92,10 @@ class PreactivationPenaltyDDPGLoss(DDPGLoss):
         if self.preactivation_weight > 0:
             loss = loss + self.preactivation_weight * penalty
         metadata["loss_preactivation"] = penalty.detach()
+        if self.teacher_key is not None:
+            teacher = tensordict.get(self.teacher_key)
+            gap = (outputs[0].get(self._action_key) - teacher).square().mean()
+            if self.teacher_weight > 0:
+                loss = loss + self.teacher_weight * gap
+            metadata["loss_teacher"] = gap.detach()
         return loss, metadata

@@ -57,6 +57,7 @@ class LossSection:
     gamma: float = MISSING
     tau: float = MISSING
     preactivation_weight: GroupWeights = field(default_factory=GroupWeights)
+    teacher_weight: float = MISSING
 
 
 @dataclass

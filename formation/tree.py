@@ -16,7 +16,15 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["Follower", "Formation", "FormationError", "LEFT", "RIGHT", "PRESETS"]
+__all__ = [
+    "Follower",
+    "Formation",
+    "FormationError",
+    "LEFT",
+    "RIGHT",
+    "PRESETS",
+    "subtree_radius",
+]
 
 LEFT = 3 * math.pi / 4
 """The paper's "Left" follower: behind the parent, 45 degrees off its backward axis, to the left."""
@@ -323,6 +331,28 @@ class Formation:
         while node != self.leader:
             node, level = parent[node], level + 1
         return level
+
+
+def subtree_radius(offsets: torch.Tensor, parent: torch.Tensor, depth: int) -> torch.Tensor:
+    """How far each vehicle's descendants sit from it: ``(k, n)``, m (0 for a vehicle without
+    followers). A heading swing of a vehicle at ``omega`` moves its farthest descendant's slot at
+    about ``omega`` times this.
+
+    Args:
+        offsets: ``(k, n, 2)`` every vehicle's slot, m, any one frame (the leader's row included).
+        parent: ``(k, N)`` each follower's parent, vehicle indices (0: the leader).
+        depth: the trees' depth (levels below the leader); the walk up takes this many steps.
+    """
+    k, n = offsets.shape[:2]
+    up = torch.cat((torch.zeros_like(parent[:, :1]), parent), dim=1)  # (k, n), the leader: itself
+    node = torch.arange(n, device=offsets.device).expand(k, n)
+    radius = torch.zeros(k, n, dtype=offsets.dtype, device=offsets.device)
+    for _ in range(depth):  # tree levels, not vehicles: after step s, node is the s-th ancestor
+        node = up.gather(1, node)
+        above = offsets.gather(1, node.unsqueeze(-1).expand(-1, -1, 2))
+        gap = torch.linalg.vector_norm(offsets - above, dim=-1)
+        radius = radius.scatter_reduce(1, node, gap, "amax")
+    return radius
 
 
 def _follower_from_dict(i: int, entry: object) -> Follower:

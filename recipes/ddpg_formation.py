@@ -44,6 +44,7 @@ from formation.models import (
     make_critic,
 )
 from formation.recipe_config import register_schema
+from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels
 from formation.tree import as_formation
 
 register_schema()
@@ -77,6 +78,8 @@ def check_config(cfg: DictConfig) -> None:
         )
     if not 0.0 < cfg.loss.gamma <= 1.0 or not 0.0 < cfg.loss.tau <= 1.0:
         raise ValueError("loss.gamma and loss.tau must lie in (0, 1]")
+    if cfg.loss.teacher_weight < 0:
+        raise ValueError(f"loss.teacher_weight must be >= 0, got {cfg.loss.teacher_weight}")
     for g in GROUPS:
         if cfg.loss.preactivation_weight[g] < 0:
             raise ValueError(
@@ -119,10 +122,13 @@ def make_env(cfg: DictConfig, num_envs: int, seed: int) -> TransformedEnv:
         **OmegaConf.to_container(cfg.env.overrides),
     )
     # (g, "episode_reward"): the running return of each vehicle, for the learning curves.
-    return TransformedEnv(
+    transformed = TransformedEnv(
         env,
         RewardSum(in_keys=[(g, "reward") for g in GROUPS], reset_keys=["_reset"] * len(GROUPS)),
     )
+    if cfg.loss.teacher_weight > 0:  # ("followers", "teacher_action") beside every observation
+        transformed.append_transform(ClassicalFollowerLabels(env))
+    return transformed
 
 
 def make_logger(cfg: DictConfig, out: Path):
@@ -139,11 +145,14 @@ def make_logger(cfg: DictConfig, out: Path):
     return get_logger(cfg.logger.backend, str(out / "logs"), cfg.logger.exp_name, **kwargs)
 
 
-def group_batch(batch, group: str):
-    """The transitions one group's loss needs, flattened over envs, time and nothing else."""
+def group_batch(batch, group: str, teacher: bool = False):
+    """The transitions one group's loss needs, flattened over envs, time and nothing else
+    (``teacher``: with the followers' ``TEACHER_KEY`` too)."""
     keys = [(group, "observation"), (group, "action")] + [
         ("next", group, k) for k in ("observation", "reward", "done", "terminated")
     ]
+    if teacher:
+        keys.append(TEACHER_KEY)
     return batch.select(*keys).reshape(-1)
 
 
@@ -220,12 +229,15 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         explore(env.reset())
 
     losses, updaters, optims = {}, {}, {}
+    teacher = cfg.loss.teacher_weight > 0
     for g in GROUPS:
         loss = PreactivationPenaltyDDPGLoss(
             actors[g],
             critics[g],
             preactivation_key=actors[g][0].out_keys[0],  # the MLP's output, before the tanh
             preactivation_weight=cfg.loss.preactivation_weight[g],
+            teacher_key=TEACHER_KEY if g == "followers" and teacher else None,
+            teacher_weight=cfg.loss.teacher_weight if g == "followers" else 0.0,
             delay_actor=True,
             delay_value=True,
         )
@@ -360,7 +372,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
             t0 = time.perf_counter()
             for g in GROUPS:
-                buffers[g].extend(group_batch(batch, g))
+                buffers[g].extend(group_batch(batch, g, teacher and g == "followers"))
                 if frames < cfg.collector.init_random_frames:
                     continue
                 for _ in range(cfg.optim.updates_per_batch):
@@ -379,6 +391,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
                 row[f"loss/{g}/value"] = float(values["loss_value"].detach())
                 row[f"loss/{g}/preactivation"] = float(values["loss_preactivation"])
+                if "loss_teacher" in values:
+                    row[f"loss/{g}/teacher"] = float(values["loss_teacher"])
                 noise[g].step(1)
                 row[f"train/{g}/sigma"] = float(noise[g].sigma)
             t_updates += time.perf_counter() - t0
