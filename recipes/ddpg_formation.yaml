@@ -56,7 +56,7 @@ loss:
   preactivation_weight:      # per group: actor loss + this * mean(pre-tanh action^2) (docs/training.md)
     leader: 0.001            # keeps the leader's turn off the tanh's flat end (seed 2 trains)
     followers: 0.001         # the followers' actor
-  teacher_weight: 0.0        # followers: actor loss + this * mean((action - classical follower's action)^2) (0: off; docs/training.md)
+  teacher_weight: 8.0        # followers: actor loss + this * mean((action - classical follower's action)^2): recursive-27 64.8 -> 68.8 %, its settled error 14.5 -> 7.8 % over 4 seeds (0: off; docs/training.md)
 
 network:
   num_cells: 256             # hidden units per layer, actors and critics

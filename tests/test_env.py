@@ -5,7 +5,16 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import check_env_specs
 
-from formation import EnvConfig, Event, Formation, FormationEnv, FormationError
+from formation import (
+    LEFT,
+    RIGHT,
+    EnvConfig,
+    Event,
+    Follower,
+    Formation,
+    FormationEnv,
+    FormationError,
+)
 from formation.geometry import push_out_of_discs
 
 
@@ -312,6 +321,51 @@ def test_follower_slot_velocity_is_the_slots_motion_relative_to_the_follower():
     assert torch.allclose(obs[..., -2:], torch.stack((forward, left), -1) / vmax, atol=1e-5)
     assert float(obs[..., -1].abs().max()) > 0.01  # the turns move the slots sideways
     assert after_td["followers", "observation"].shape[-1] == obs.shape[-1]
+
+
+def _turn_rates(env, command):
+    """Each follower's turn rate over one step from the start at +command, rad/s ``(B, N)``."""
+    nxt = env.step(env.reset().update(act(env, 0.0, [command, 0.0])))["next"]
+    return (nxt["followers", "heading"][..., 0] - env.config.initial_heading) / env.config.dt
+
+
+def test_follower_parent_turn_speed_caps_only_followers_with_followers():
+    """paper-9 at +1 turn for every follower: l1 and l2 (children 20 m out) turn at 10 / 20 =
+    0.5 rad/s, the leaves at follower_max_turn_rate; a small command turns all alike (the cap
+    clips, it does not scale)."""
+    cfg = EnvConfig(follower_parent_turn_speed=10.0)
+    env = FormationEnv("paper-9", num_envs=3, obstacles=[], config=cfg)
+    full = cfg.follower_max_turn_rate
+    capped = torch.tensor([False, False, True, True, False, False, False, False])
+    rate = _turn_rates(env, 1.0)
+    torch.testing.assert_close(rate[:, capped], torch.full((3, 2), 0.5))
+    torch.testing.assert_close(rate[:, ~capped], torch.full((3, 6), full))
+    torch.testing.assert_close(_turn_rates(env, 0.3), torch.full((3, 8), 0.3 * full))
+    off = FormationEnv("paper-9", num_envs=3, obstacles=[])
+    torch.testing.assert_close(_turn_rates(off, 1.0), torch.full((3, 8), full))
+    with pytest.raises(ValueError, match="follower_parent_turn_speed must be >= 0"):
+        EnvConfig(follower_parent_turn_speed=-1.0)
+
+
+def test_follower_parent_turn_speed_follows_each_episodes_tree_and_scale():
+    """With a mix tree (every follower under the leader) and scaled formations, each env caps
+    the followers that have followers in its own tree, at 10 m/s over its own scaled reach."""
+    flat = Formation(
+        [Follower(f"g{i}", "leader", 20.0 + 5 * i, LEFT if i % 2 else RIGHT) for i in range(8)]
+    )
+    cfg = EnvConfig(
+        follower_parent_turn_speed=10.0, formation_scale_min=0.8, formation_scale_max=1.2
+    )
+    env = FormationEnv("paper-9", num_envs=16, config=cfg, mix=[flat], mix_share=0.5, seed=1)
+    rate = _turn_rates(env, 1.0)
+    p9 = (env.episode_parents() == env.parent_index).all(-1)  # (B,) envs that drew paper-9
+    assert 0 < int(p9.sum()) < 16
+    full = torch.full_like(rate, cfg.follower_max_turn_rate)
+    torch.testing.assert_close(rate[~p9], full[~p9])
+    reach = env._slot_distance[p9][:, 4]  # l1's first child's distance: 20 m x the scale
+    expect = torch.minimum(10.0 / reach, full[p9][:, 0])
+    torch.testing.assert_close(rate[p9][:, 2], expect)
+    torch.testing.assert_close(rate[p9][:, [0, 1, 4, 5, 6, 7]], full[p9][:, :6])
 
 
 def test_same_seed_same_rollout_and_global_rng_untouched():

@@ -13,7 +13,7 @@ from formation.models import NetworkConfig, make_actor, make_critic
 NET = NetworkConfig(num_cells=16, depth=1)
 
 
-def _loss(group: str, weight: float, seed: int = 0):
+def _loss(group: str, weight: float, seed: int = 0, **teacher):
     torch.manual_seed(seed)
     env = FormationEnv("paper-3", num_envs=4, seed=seed)
     actor, critic = make_actor(env, group, NET), make_critic(env, group, NET)
@@ -28,6 +28,7 @@ def _loss(group: str, weight: float, seed: int = 0):
         preactivation_weight=weight,
         delay_actor=True,
         delay_value=True,
+        **teacher,
     )
     loss.set_keys(
         state_action_value=(group, "state_action_value"),
@@ -81,3 +82,39 @@ def test_a_key_the_actor_does_not_write_is_rejected():
         PreactivationPenaltyDDPGLoss(
             actor, critic, preactivation_key=("leader", "logits"), preactivation_weight=0.1
         )
+
+
+def test_teacher_term_is_the_weighted_mean_square_of_action_minus_teacher():
+    key = ("followers", "teacher_action")
+    loss, actor, batch = _loss("followers", 0.0, teacher_key=key)
+    batch.set(key, torch.rand(batch.shape[0], 2, 2, generator=torch.Generator().manual_seed(1)))
+    plain = loss(batch.clone())
+    action = actor(batch.select(("followers", "observation")).clone())["followers", "action"]
+    expected = (action - batch[key]).square().mean()
+    assert torch.allclose(plain["loss_teacher"], expected)
+    loss.teacher_weight = 0.7
+    taught = loss(batch.clone())
+    assert torch.allclose(taught["loss_actor"], plain["loss_actor"] + 0.7 * expected)
+    assert torch.allclose(taught["loss_value"], plain["loss_value"])
+    # the gradient pulls the action towards the teacher's
+    actor.zero_grad()
+    taught["loss_actor"].backward()
+    assert any(p.grad.abs().sum() > 0 for p in actor.parameters())
+
+
+def test_without_a_teacher_key_there_is_no_teacher_term():
+    loss, _, batch = _loss("followers", 0.0)
+    assert "loss_teacher" not in loss(batch.clone()).keys()
+
+
+@pytest.mark.parametrize(
+    "teacher, message",
+    [
+        ({"teacher_weight": 0.5}, "teacher_weight > 0 needs a teacher_key"),
+        ({"teacher_weight": -1.0, "teacher_key": ("followers", "t")}, "teacher_weight must be"),
+        ({"teacher_weight": math.nan, "teacher_key": ("followers", "t")}, "teacher_weight must"),
+    ],
+)
+def test_bad_teacher_settings_are_rejected(teacher, message):
+    with pytest.raises(ValueError, match=message):
+        _loss("followers", 0.0, **teacher)

@@ -185,6 +185,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
             "loss.preactivation_weight.followers must be >= 0",
         ),
         ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
+        ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
@@ -228,3 +229,29 @@ def test_same_seed_same_losses(tmp_path):
         with_penalty = [r[f"loss/{g}/actor"] for r in histories[0] if f"loss/{g}/actor" in r]
         without = [r[f"loss/{g}/actor"] for r in plain if f"loss/{g}/actor" in r]
         assert with_penalty and with_penalty != without
+
+
+def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
+    """loss.teacher_weight > 0 (the default is 8): the followers' transitions carry the classical followers'
+    action, their actor loss includes the term (logged as loss/followers/teacher), the leader's
+    does not, and the run deploys a policy like any other."""
+    out = tmp_path / "t"
+    common = [
+        *TINY,
+        "collector.total_frames=120",
+        "eval.interval_frames=0",
+        "eval.formations=[]",
+        "eval.render=false",
+        "checkpoint.interval_frames=0",
+        "logger.backend=none",
+    ]
+    run(*common, f"output_dir={out}", "loss.teacher_weight=1.0")
+    history = torch.load(out / "checkpoint.pt", weights_only=True)["history"]
+    taught = [r["loss/followers/teacher"] for r in history if "loss/followers/teacher" in r]
+    assert taught and all(0.0 < v < 4.0 for v in taught)  # a mean square of [-1, 1] gaps
+    assert not any("loss/leader/teacher" in r for r in history)
+    run(*common, f"output_dir={tmp_path / 'p'}", "loss.teacher_weight=0")
+    plain = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)["history"]
+    assert not any("loss/followers/teacher" in r for r in plain)
+    actor = [r["loss/followers/actor"] for r in history if "loss/followers/actor" in r]
+    assert actor != [r["loss/followers/actor"] for r in plain if "loss/followers/actor" in r]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from formation import LEFT, RIGHT, Follower, Formation, FormationError
-from formation.tree import PRESETS
+from formation.tree import PRESETS, subtree_radius
 
 
 def test_paper9_worked_check():
@@ -170,6 +170,28 @@ def test_half_width_and_radius_of_paper_9():
     f = Formation.preset("paper-9")
     assert math.isclose(f.half_width(), 42.43, abs_tol=1e-2)  # F3 / F6, 3 x 20 / sqrt 2
     assert math.isclose(f.radius(), math.hypot(42.43, 42.43), abs_tol=1e-2)
+
+
+def test_subtree_radius_is_the_farthest_descendant_of_each_vehicle():
+    """paper-9: the leader reaches l1's children 60 m out along the same bearing, l1 / l2 their
+    children 20 m out, leaves nothing; recursive-27's 80 m followers reach 60 m (the 20 m
+    followers of their 40 m followers). Two trees in one batch keep their own parents."""
+    p9, r27 = Formation.preset("paper-9"), Formation.preset("recursive-27")
+    got = subtree_radius(p9.nominal_offsets()[None], p9.parent_index[None], p9.depth)[0]
+    torch.testing.assert_close(got, torch.tensor([60.0, 0, 0, 20, 20, 0, 0, 0, 0]))
+    got = subtree_radius(r27.nominal_offsets()[None], r27.parent_index[None], r27.depth)[0]
+    assert got[9].item() == pytest.approx(60.0) and got[10].item() == pytest.approx(60.0)
+    assert got[13].item() == pytest.approx(20.0) and (got[got > 0].numel() == 9)
+    flat = Formation.preset("paper-5")  # every follower under the leader
+    points = p9.nominal_offsets()[:5]  # any points: the radius is a distance between rows
+    both = subtree_radius(
+        torch.stack((points, flat.nominal_offsets())),
+        torch.stack((torch.tensor([0, 0, 0, 3]), flat.parent_index)),  # vehicle 4 under 3
+        2,
+    )
+    assert both[0, 3].item() == pytest.approx(float((points[3] - points[4]).norm()))
+    assert both[0, 0].item() == pytest.approx(float(points.norm(dim=-1).max()))
+    assert both[1, 1:].abs().max() == 0
 
 
 @pytest.mark.parametrize(
