@@ -431,6 +431,11 @@ class ClassicalController(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         if env is not None:
+            if env.mixed:
+                raise ValueError(
+                    "ClassicalController follows the env's formation tree; an env with mix "
+                    "formations draws other trees for some episodes"
+                )
             formation, config = env.formation, env.config
             # A closure, not an attribute: the env (an nn.Module) must not become a submodule.
             self._obstacles = lambda: env.obstacles

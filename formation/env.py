@@ -192,6 +192,12 @@ class FormationEnv(EnvBase):
         self._depth = max(t.depth for t in trees)
         self._min_separation = min(t.min_separation for t in trees)
 
+    @property
+    def mixed(self) -> bool:
+        """Whether episodes draw their tree from mix formations (``mix=[...]``), so that a
+        follower's parent may differ from the formation's."""
+        return self._mixed
+
     def episode_parents(self) -> torch.Tensor:
         """Each follower's parent in the current episode of every env, ``(B, N)`` vehicle indices
         (0: the leader, ``j``: follower ``j - 1``): the formation's, or with ``mix`` the drawn

@@ -102,6 +102,11 @@ def check_config(cfg: DictConfig) -> None:
                 f"env.mix_formations: {name!r} is one of eval.formations; the evaluated "
                 "formations stay out of training"
             )
+    if cfg.loss.teacher_weight > 0 and cfg.env.mix_formations:
+        raise ValueError(
+            "loss.teacher_weight > 0 needs env.mix_formations=[]: the classical teacher follows "
+            "env.formation's tree (set loss.teacher_weight=0 to train on mix formations)"
+        )
 
 
 def run_dir(cfg: DictConfig) -> Path:

@@ -104,7 +104,7 @@ def test_teacher_term_is_the_weighted_mean_square_of_action_minus_teacher():
 
 def test_without_a_teacher_key_there_is_no_teacher_term():
     loss, _, batch = _loss("followers", 0.0)
-    assert "loss_teacher" not in loss(batch.clone()).keys()
+    assert "loss_teacher" not in loss(batch.clone())
 
 
 @pytest.mark.parametrize(

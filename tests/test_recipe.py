@@ -186,6 +186,10 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ),
         ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
         ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
+        (
+            "env.mix_formations=[recipes/formations/chain-3.yaml]",
+            "loss.teacher_weight > 0 needs env.mix_formations=[]",
+        ),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
@@ -232,9 +236,10 @@ def test_same_seed_same_losses(tmp_path):
 
 
 def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
-    """loss.teacher_weight > 0 (the default is 8): the followers' transitions carry the classical followers'
-    action, their actor loss includes the term (logged as loss/followers/teacher), the leader's
-    does not, and the run deploys a policy like any other."""
+    """loss.teacher_weight > 0 (the default is 8): the followers' transitions carry the
+    classical followers' action, their actor loss includes the term (logged as
+    loss/followers/teacher), the leader's does not, and the run deploys a policy like any
+    other."""
     out = tmp_path / "t"
     common = [
         *TINY,

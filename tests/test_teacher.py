@@ -1,10 +1,11 @@
 """formation.teacher: the classical followers' actions beside every observation."""
 
+import pytest
 import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from formation import FormationEnv
+from formation import LEFT, RIGHT, Follower, Formation, FormationEnv
 from formation.controllers import ClassicalController
 from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels
 
@@ -41,3 +42,11 @@ def test_labels_are_the_classical_followers_actions_across_partial_resets():
         assert torch.equal(out["next", TEACHER_KEY], controller.follower_actions(out["next"]))
         assert labels.abs().max() <= 1.0
     assert partial > 0, "no partial reset happened: the test proves nothing about them"
+
+
+def test_an_env_with_mix_formations_is_refused():
+    """The classical controller follows the formation's tree; a mix env draws others."""
+    chain = Formation([Follower("f1", "leader", 20.0, LEFT), Follower("f2", "f1", 20.0, RIGHT)])
+    base = FormationEnv("paper-3", num_envs=2, seed=0, mix=[chain])
+    with pytest.raises(ValueError, match="mix formations"):
+        ClassicalFollowerLabels(base)
