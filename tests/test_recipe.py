@@ -27,6 +27,17 @@ TINY = [
     "threads=1",
 ]
 
+# a run that trains a few updates and writes a checkpoint, nothing else
+SHORT = [
+    *TINY,
+    "collector.total_frames=120",
+    "eval.interval_frames=0",
+    "eval.formations=[]",
+    "eval.render=false",
+    "checkpoint.interval_frames=0",
+    "logger.backend=none",
+]
+
 
 def run(*overrides: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONHASHSEED="0")
@@ -200,15 +211,7 @@ def test_bad_config_fails_before_training(override, message, tmp_path):
 
 
 def test_same_seed_same_losses(tmp_path):
-    common = [
-        *TINY,
-        "collector.total_frames=120",
-        "eval.interval_frames=0",
-        "eval.formations=[]",
-        "eval.render=false",
-        "checkpoint.interval_frames=0",
-        "logger.backend=none",
-    ]
+    common = SHORT
     histories = []
     for name in ("a", "b"):
         run(*common, f"output_dir={tmp_path / name}")
@@ -238,18 +241,9 @@ def test_same_seed_same_losses(tmp_path):
 def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
     """loss.teacher_weight > 0 (the default is 8): the followers' transitions carry the
     classical followers' action, their actor loss includes the term (logged as
-    loss/followers/teacher), the leader's does not, and the run deploys a policy like any
-    other."""
+    loss/followers/teacher), and the leader's does not."""
     out = tmp_path / "t"
-    common = [
-        *TINY,
-        "collector.total_frames=120",
-        "eval.interval_frames=0",
-        "eval.formations=[]",
-        "eval.render=false",
-        "checkpoint.interval_frames=0",
-        "logger.backend=none",
-    ]
+    common = SHORT
     run(*common, f"output_dir={out}", "loss.teacher_weight=1.0")
     history = torch.load(out / "checkpoint.pt", weights_only=True)["history"]
     taught = [r["loss/followers/teacher"] for r in history if "loss/followers/teacher" in r]
