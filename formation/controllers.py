@@ -177,6 +177,12 @@ def free_heading(
         points = None
         start = position[:, :, None, None, :].expand_as(u)
         seg_start, seg_dir, seg_len = start.unsqueeze(-2), u.unsqueeze(-2), length
+    # Only the discs that some path can reach can block one: keep those (the candidates above
+    # came from every disc). Exact: a disc farther than the longest path plus its largest
+    # inflated radius blocks nothing and costs nothing.
+    centre, big, dist, active = _reachable_discs(
+        centre, big, dist, active, seg_len.sum(-1).flatten(2).amax(-1)
+    )
     # Closest approach of every path to every disc centre, squared: (B, K, D, C, M).
     near = _segment_distance_sq(seg_start, seg_dir, seg_len, centre).amin(-2)
     limit = torch.minimum(big[:, None, None, :, None, :], dist[:, :, None, None, None, :])
@@ -257,6 +263,44 @@ def _turn_paths(
     direction = torch.stack((torch.cos(psi), torch.sin(psi)), dim=-1)
     points = position[:, :, None, None, None, :] + torch.cumsum(step.unsqueeze(-1) * direction, -2)
     return points, direction, step
+
+
+def _reachable_discs(
+    centre: torch.Tensor,
+    big: torch.Tensor,
+    dist: torch.Tensor,
+    active: torch.Tensor,
+    path_length: torch.Tensor,
+    margin: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The discs that a path of at most ``path_length`` could come within their largest
+    inflated radius of, in their order, as few columns as the env that needs the most.
+
+    Args:
+        centre: ``(B, M, 2)`` m; big: ``(B, L, M)`` inflated radii, m; dist: ``(B, K, M)`` the
+            vehicles' distances to the centres, m; active: ``(B, M)`` bool.
+        path_length: ``(B, K)`` the longest path of each vehicle, m.
+        margin: m of slack on the test (rounding in the squared distances).
+
+    Returns:
+        ``centre, big, dist, active`` with ``M`` cut to ``M'`` (the largest count of reachable
+        discs over the batch, at least 1); the columns an env does not need are inactive.
+    """
+    m = centre.shape[1]
+    reachable = active & (
+        dist - path_length.unsqueeze(-1) < big.amax(1, keepdim=True) + margin
+    ).any(1)  # (B, M)
+    keep = max(int(reachable.sum(-1).max()), 1)
+    if keep >= m:
+        return centre, big, dist, active
+    index = torch.arange(m, device=centre.device)
+    order = torch.where(reachable, index, index + m).argsort(-1)[:, :keep]  # (B, M')
+    return (
+        centre.gather(1, order.unsqueeze(-1).expand(-1, -1, 2)),
+        big.gather(2, order.unsqueeze(1).expand(-1, big.shape[1], -1)),
+        dist.gather(2, order.unsqueeze(1).expand(-1, dist.shape[1], -1)),
+        reachable.gather(1, order),
+    )
 
 
 def _segment_distance_sq(

@@ -174,6 +174,50 @@ def test_free_heading_goes_around_a_disc_and_keeps_a_free_bearing():
     assert chosen.item() == pytest.approx(0.0)
 
 
+def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
+    """The search drops the discs beyond every path's reach before the distance tests: the
+    same headings, levels and dynamics as with every disc tested."""
+    g = torch.Generator().manual_seed(3)
+    b, k, m = 64, 3, 24
+    position = (torch.rand(b, k, 2, generator=g) - 0.5) * 400.0
+    obstacles = torch.cat(
+        (
+            (torch.rand(b, m, 2, generator=g) - 0.5) * 500.0,
+            torch.rand(b, m, 1, generator=g) * 25.0,
+        ),
+        dim=-1,
+    )
+    obstacles[:, ::5, 2] = 0.0  # some inactive discs
+    speed = 2.0 + torch.rand(b, k, generator=g) * 10.0
+    kw = dict(
+        desired=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
+        heading=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
+        speed=speed,
+        obstacles=obstacles,
+        inflation=torch.tensor([20.0, 6.5]),
+        reach=speed * 5.0 + 6.5,
+        turn_rate=torch.tensor([0.3, 1.0]),
+        turn_accel=torch.tensor([0.5, 10.0]),
+        bound=250.0,
+        level_cost=0.3,
+        dynamics_cost=1.5,
+    )
+    pruned = free_heading(position, **kw)
+    kept = []
+    real = controllers._reachable_discs
+    monkeypatch.setattr(
+        controllers,
+        "_reachable_discs",
+        lambda *a, **kws: kept.append(real(*a, **kws)[0].shape[1]) or a[:4],
+    )
+    every = free_heading(position, **kw)
+    assert 0 < kept[0] < m  # the test exercises a real cut
+    for p, e in zip(pruned, every):
+        assert torch.equal(p, e)
+    # blocked candidates exist: the choice is not simply the desired heading everywhere
+    assert not torch.allclose(pruned[0], controllers.wrap_angle(kw["desired"]))
+
+
 def test_docstring_examples():
     result = doctest.testmod(controllers, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
