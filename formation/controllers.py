@@ -825,21 +825,26 @@ class ClassicalController(TensorDictModuleBase):
         last_leader_turn = parent_turn[:, self._leader_child : self._leader_child + 1]
         return position, heading, speed, obstacles, parent_turn, last_leader_turn
 
-    def follower_actions(self, tensordict: TensorDictBase, state=None) -> torch.Tensor:
+    def follower_actions(
+        self, tensordict: TensorDictBase, state=None, envs: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The followers' actions, ``(B, N, 2)`` = (omega / follower_max_turn_rate, a /
         follower_max_accel) in [-1, 1], from an env's output (``state``: its :meth:`_state`, if
-        already read)."""
+        already read; ``envs``: ``(R,)`` indices of the only envs to compute, ``(R, N, 2)``)."""
         cfg = self.config
-        position, heading, speed, obstacles, parent_turn, last_leader_turn = (
-            state if state is not None else self._state(tensordict)
-        )
+        state = state if state is not None else self._state(tensordict)
+        slot = tensordict.get(("followers", "slot"))
+        if envs is not None:
+            state = tuple(s[envs] for s in state)
+            slot = slot[envs]
+        position, heading, speed, obstacles, parent_turn, last_leader_turn = state
         if self.turn_feedforward == "leader":
             lim = self.leader_turn_limit
             parent_turn = last_leader_turn.clamp(-lim, lim).expand_as(parent_turn)
         elif self.turn_feedforward == "none":
             parent_turn = torch.zeros_like(parent_turn)
         omega, accel = self.follower_controls(
-            position, heading, speed, tensordict.get(("followers", "slot")), parent_turn, obstacles
+            position, heading, speed, slot, parent_turn, obstacles
         )
         return torch.stack(
             (omega / cfg.follower_max_turn_rate, accel / cfg.follower_max_accel), dim=-1

@@ -47,7 +47,19 @@ class ClassicalFollowerLabels(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        return self._label(tensordict_reset)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if mask is None or bool(mask.all()):
+            return self._label(tensordict_reset)
+        # A partial reset: EnvBase.reset keeps the other envs' entries from its input (as
+        # FormationEnv's own partial reset relies on), so only the reset envs are labelled;
+        # the other rows stay zero and are never read.
+        envs = mask.reshape(-1).nonzero().squeeze(-1)
+        slot = tensordict_reset.get(("followers", "slot"))  # (B, N, 2)
+        labels = slot.new_zeros(slot.shape)
+        if envs.numel():
+            labels[envs] = self._controller.follower_actions(tensordict_reset, envs=envs)
+        tensordict_reset.set(TEACHER_KEY, labels)
+        return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         followers = observation_spec["followers"]

@@ -212,7 +212,7 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
     )
     every = free_heading(position, **kw)
     assert 0 < kept[0] < m  # the test exercises a real cut
-    for p, e in zip(pruned, every):
+    for p, e in zip(pruned, every, strict=True):
         assert torch.equal(p, e)
     # blocked candidates exist: the choice is not simply the desired heading everywhere
     assert not torch.allclose(pruned[0], controllers.wrap_angle(kw["desired"]))
