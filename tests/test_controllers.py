@@ -205,11 +205,12 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
     pruned = free_heading(position, **kw)
     kept = []
     real = controllers._reachable_discs
-    monkeypatch.setattr(
-        controllers,
-        "_reachable_discs",
-        lambda *a, **kws: kept.append(real(*a, **kws)[0].shape[1]) or a[:4],
-    )
+
+    def every_disc(centre, big, dist, active, path_length):
+        kept.append(real(centre, big, dist, active, path_length)[0].shape[1])
+        return centre, big, dist, active
+
+    monkeypatch.setattr(controllers, "_reachable_discs", every_disc)
     every = free_heading(position, **kw)
     assert 0 < kept[0] < m  # the test exercises a real cut
     for p, e in zip(pruned, every, strict=True):
