@@ -44,6 +44,7 @@ class OptimSection:
     updates_per_batch: int = MISSING
     max_grad_norm: float = MISSING
     weight_decay: float = MISSING
+    fused: bool = MISSING
 
 
 @dataclass

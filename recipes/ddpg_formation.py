@@ -161,6 +161,62 @@ def group_batch(batch, group: str, teacher: bool = False):
     return batch.select(*keys).reshape(-1)
 
 
+def make_loss(cfg: DictConfig, group: str, actor, critic) -> PreactivationPenaltyDDPGLoss:
+    """One group's DDPG loss (SPEC §8: TD(0), target actor and critic), its keys under
+    ``group``; the followers' includes the teacher term when ``loss.teacher_weight > 0``."""
+    taught = group == "followers" and cfg.loss.teacher_weight > 0
+    loss = PreactivationPenaltyDDPGLoss(
+        actor,
+        critic,
+        preactivation_key=actor[0].out_keys[0],  # the MLP's output, before the tanh
+        preactivation_weight=cfg.loss.preactivation_weight[group],
+        teacher_key=TEACHER_KEY if taught else None,
+        teacher_weight=cfg.loss.teacher_weight if taught else 0.0,
+        delay_actor=True,
+        delay_value=True,
+    )
+    loss.set_keys(
+        state_action_value=(group, "state_action_value"),
+        reward=(group, "reward"),
+        done=(group, "done"),
+        terminated=(group, "terminated"),
+        priority=(group, "td_error"),
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+    return loss
+
+
+def make_optimizers(cfg: DictConfig, loss) -> dict:
+    """``{loss term: Adam}``: the actor's and the critic's, each over its own parameters."""
+    kwargs = {"weight_decay": cfg.optim.weight_decay, "fused": cfg.optim.fused or None}
+    return {
+        "loss_actor": torch.optim.Adam(
+            loss.actor_network_params.flatten_keys().values(), lr=cfg.optim.actor_lr, **kwargs
+        ),
+        "loss_value": torch.optim.Adam(
+            loss.value_network_params.flatten_keys().values(), lr=cfg.optim.critic_lr, **kwargs
+        ),
+    }
+
+
+def gradient_step(cfg: DictConfig, loss, optims: dict, sample):
+    """One gradient step of each of ``optims`` on its term of ``loss(sample)`` (clipped at
+    ``optim.max_grad_norm``); returns the loss's output. The soft target update is the
+    caller's."""
+    values = loss(sample)
+    for name, opt in optims.items():
+        values[name].backward()
+        if cfg.optim.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(
+                opt.param_groups[0]["params"],
+                cfg.optim.max_grad_norm,
+                foreach=cfg.optim.fused or None,
+            )
+        opt.step()
+        opt.zero_grad()
+    return values
+
+
 def validate(actors: dict, env_config: EnvConfig, cfg: DictConfig) -> dict:
     """Deterministic policy with the actor weights ``actors`` (``{group: state_dict}``) over the
     validation layouts (never the evaluation bank), on the training formation and on
@@ -236,38 +292,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
     losses, updaters, optims = {}, {}, {}
     teacher = cfg.loss.teacher_weight > 0
     for g in GROUPS:
-        loss = PreactivationPenaltyDDPGLoss(
-            actors[g],
-            critics[g],
-            preactivation_key=actors[g][0].out_keys[0],  # the MLP's output, before the tanh
-            preactivation_weight=cfg.loss.preactivation_weight[g],
-            teacher_key=TEACHER_KEY if g == "followers" and teacher else None,
-            teacher_weight=cfg.loss.teacher_weight if g == "followers" else 0.0,
-            delay_actor=True,
-            delay_value=True,
-        )
-        loss.set_keys(
-            state_action_value=(g, "state_action_value"),
-            reward=(g, "reward"),
-            done=(g, "done"),
-            terminated=(g, "terminated"),
-            priority=(g, "td_error"),
-        )
-        loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
-        losses[g] = loss
-        updaters[g] = SoftUpdate(loss, tau=cfg.loss.tau)
-        optims[g] = {
-            "loss_actor": torch.optim.Adam(
-                loss.actor_network_params.flatten_keys().values(),
-                lr=cfg.optim.actor_lr,
-                weight_decay=cfg.optim.weight_decay,
-            ),
-            "loss_value": torch.optim.Adam(
-                loss.value_network_params.flatten_keys().values(),
-                lr=cfg.optim.critic_lr,
-                weight_decay=cfg.optim.weight_decay,
-            ),
-        }
+        losses[g] = make_loss(cfg, g, actors[g], critics[g])
+        updaters[g] = SoftUpdate(losses[g], tau=cfg.loss.tau)
+        optims[g] = make_optimizers(cfg, losses[g])
     buffers = {
         g: TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer.memory_size, device=cfg.device),
@@ -289,6 +316,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
             losses[g].load_state_dict(ckpt["losses"][g])
             for name, opt in optims[g].items():
                 opt.load_state_dict(ckpt["optimizers"][g][name])
+                for group in opt.param_groups:  # this config's kernel, not the checkpoint's
+                    group["fused"] = cfg.optim.fused or None
             noise[g].sigma.copy_(ckpt["sigma"][g])
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
         train_time = ckpt["counters"]["train_time_s"]
@@ -381,16 +410,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 if frames < cfg.collector.init_random_frames:
                     continue
                 for _ in range(cfg.optim.updates_per_batch):
-                    sample = buffers[g].sample()
-                    values = losses[g](sample)
-                    for name, opt in optims[g].items():
-                        values[name].backward()
-                        if cfg.optim.max_grad_norm > 0:
-                            torch.nn.utils.clip_grad_norm_(
-                                opt.param_groups[0]["params"], cfg.optim.max_grad_norm
-                            )
-                        opt.step()
-                        opt.zero_grad()
+                    values = gradient_step(cfg, losses[g], optims[g], buffers[g].sample())
                     updaters[g].step()
                     n_updates += 1
                 row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())

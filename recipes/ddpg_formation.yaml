@@ -49,6 +49,7 @@ optim:
   updates_per_batch: 16      # gradient steps per group per iteration
   max_grad_norm: 1.0         # gradient clipping (0: off)
   weight_decay: 0.0          # Adam weight decay
+  fused: true                # Adam's fused kernel and a foreach gradient norm: the same update in fewer ops (false: one op per tensor)
 
 loss:
   gamma: 0.95                # discount, TD(0) [paper]

@@ -238,6 +238,34 @@ def test_same_seed_same_losses(tmp_path):
         assert with_penalty and with_penalty != without
 
 
+def test_fused_optimiser_makes_the_same_update(tmp_path):
+    """optim.fused (the default) only changes the kernels: Adam's fused step and a foreach
+    gradient norm give the per-tensor run's losses to float rounding, and the checkpoint's
+    optimisers say which kernel ran. (A small max_grad_norm: every step is clipped.)"""
+    histories, fused = [], []
+    for name, flag in (("fused", "true"), ("plain", "false")):
+        run(
+            *SHORT,
+            f"output_dir={tmp_path / name}",
+            f"optim.fused={flag}",
+            "optim.max_grad_norm=0.01",
+        )
+        ckpt = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+        histories.append([r for r in ckpt["history"] if "loss/followers/value" in r])
+        groups = [
+            group
+            for opts in ckpt["optimizers"].values()
+            for opt in opts.values()
+            for group in opt["param_groups"]
+        ]
+        fused.append({group["fused"] for group in groups})
+    assert fused == [{True}, {None}]
+    assert histories[0]
+    for a, b in zip(*histories, strict=True):
+        for key in (k for k in a if k.startswith("loss/")):
+            assert a[key] == pytest.approx(b[key], rel=1e-3, abs=1e-5), key
+
+
 def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
     """loss.teacher_weight > 0 (the default is 8): the followers' transitions carry the
     classical followers' action, their actor loss includes the term (logged as
