@@ -20,7 +20,20 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import DDPGLoss
 
-__all__ = ["PreactivationPenaltyDDPGLoss"]
+__all__ = ["PreactivationPenaltyDDPGLoss", "group_keys"]
+
+
+def group_keys(group: str) -> dict[str, NestedKey]:
+    """The ``DDPGLoss.set_keys`` arguments of one agent group: its state-action value, reward,
+    done, terminated and TD-error keys under ``group`` (the env's per-group done flags have
+    the shape of the group's reward, as ``DDPGLoss`` needs)."""
+    return {
+        "state_action_value": (group, "state_action_value"),
+        "reward": (group, "reward"),
+        "done": (group, "done"),
+        "terminated": (group, "terminated"),
+        "priority": (group, "td_error"),
+    }
 
 
 class PreactivationPenaltyDDPGLoss(DDPGLoss):

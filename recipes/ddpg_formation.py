@@ -32,7 +32,7 @@ from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
 from formation.checkpoint import save_atomic
-from formation.losses import PreactivationPenaltyDDPGLoss
+from formation.losses import PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import (
     CHECKPOINT_FORMAT,
     GROUPS,
@@ -175,13 +175,7 @@ def make_loss(cfg: DictConfig, group: str, actor, critic) -> PreactivationPenalt
         delay_actor=True,
         delay_value=True,
     )
-    loss.set_keys(
-        state_action_value=(group, "state_action_value"),
-        reward=(group, "reward"),
-        done=(group, "done"),
-        terminated=(group, "terminated"),
-        priority=(group, "td_error"),
-    )
+    loss.set_keys(**group_keys(group))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     return loss
 

@@ -7,7 +7,7 @@ import torch
 from torchrl.objectives import ValueEstimators
 
 from formation import FormationEnv
-from formation.losses import PreactivationPenaltyDDPGLoss
+from formation.losses import PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import NetworkConfig, make_actor, make_critic
 
 NET = NetworkConfig(num_cells=16, depth=1)
@@ -30,13 +30,7 @@ def _loss(group: str, weight: float, seed: int = 0, **teacher):
         delay_value=True,
         **teacher,
     )
-    loss.set_keys(
-        state_action_value=(group, "state_action_value"),
-        reward=(group, "reward"),
-        done=(group, "done"),
-        terminated=(group, "terminated"),
-        priority=(group, "td_error"),
-    )
+    loss.set_keys(**group_keys(group))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
     return loss, actor, batch
 
