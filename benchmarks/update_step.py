@@ -11,7 +11,10 @@ clipped Adam step for the actor and one for the critic, the soft target update.
 Both settings of ``optim.fused`` are built from the same seed on the same replay data, and
 timed in alternating blocks of ``--block`` updates of both groups (so that a machine whose
 speed drifts, as this one's does from minute to minute, drifts for both); each number is the
-median over ``--rounds`` blocks, in ms per update of one group. Not a test; run it alone.
+median over ``--rounds`` blocks, in ms per update of one group. The soft target update alone
+is also timed both ways, TorchRL's ``SoftUpdate`` (a few Python calls per tensor) against the
+recipe's :class:`~formation.losses.ForeachSoftUpdate` (one fused ``lerp``), in ms per step of
+one group. Not a test; run it alone.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -37,6 +40,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 
 import ddpg_formation as recipe  # noqa: E402
 
+from formation.losses import ForeachSoftUpdate  # noqa: E402
 from formation.models import GROUPS, NetworkConfig, make_actor, make_critic  # noqa: E402
 
 
@@ -58,7 +62,7 @@ def build(cfg, env, rollout):
         )
         parts[g] = (
             loss,
-            SoftUpdate(loss, tau=cfg.loss.tau),
+            ForeachSoftUpdate(loss, tau=cfg.loss.tau),
             recipe.make_optimizers(cfg, loss),
             buffer,
         )
@@ -99,12 +103,25 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(3):
             update_all(cfgs[fused], parts)
     times = {fused: [] for fused in runs}
+    # the soft updates of both kinds on the same losses (each construction copies the
+    # sources into the targets, as the recipe's does)
+    softs = {
+        kind: [kind(loss, tau=cfg.loss.tau) for loss, *_ in runs[True].values()]
+        for kind in (SoftUpdate, ForeachSoftUpdate)
+    }
+    soft_times = {kind: [] for kind in softs}
     for _ in range(args.rounds):
         for fused, parts in runs.items():
             t0 = time.perf_counter()
             for _ in range(args.block):
                 update_all(cfgs[fused], parts)
             times[fused].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
+        for kind, updaters in softs.items():
+            t0 = time.perf_counter()
+            for _ in range(args.block):
+                for updater in updaters:
+                    updater.step()
+            soft_times[kind].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
     result = {
         "ms_per_group_update": {
             f"fused={fused}": round(statistics.median(t), 2) for fused, t in times.items()
@@ -113,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
             f"fused={fused}": round(min(t), 2) for fused, t in times.items()
         },
         "speedup": round(statistics.median(times[False]) / statistics.median(times[True]), 3),
+        "ms_per_group_soft_update": {
+            kind.__name__: round(statistics.median(t), 3) for kind, t in soft_times.items()
+        },
         "batch_size": cfg.buffer.batch_size,
         "num_cells": cfg.network.num_cells,
         "threads": torch.get_num_threads(),

@@ -1,5 +1,5 @@
 """The recipe's DDPG loss: TorchRL's :class:`~torchrl.objectives.DDPGLoss` with a penalty on the
-actor's pre-tanh output.
+actor's pre-tanh output, and its soft target update in one fused operation.
 
 A deterministic actor whose pre-tanh output grows large gets almost no gradient through its
 tanh: its action stays at the end of the range whatever the critic says. Adding
@@ -18,9 +18,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.objectives import DDPGLoss
+from torchrl.objectives import DDPGLoss, SoftUpdate
 
-__all__ = ["PreactivationPenaltyDDPGLoss", "group_keys"]
+__all__ = ["ForeachSoftUpdate", "PreactivationPenaltyDDPGLoss", "group_keys"]
 
 
 def group_keys(group: str) -> dict[str, NestedKey]:
@@ -112,3 +112,43 @@ class PreactivationPenaltyDDPGLoss(DDPGLoss):
                 loss = loss + self.teacher_weight * gap
             metadata["loss_teacher"] = gap.detach()
         return loss, metadata
+
+
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate` whose ``step`` is one fused
+    ``lerp`` over every target tensor (``target += tau * (source - target)``).
+
+    ``SoftUpdate.step`` walks its sources and targets as TensorDicts, a few Python calls per
+    tensor, on every gradient update; this class takes the same source and target tensors
+    once, when the updater initialises (the loss's parameters and target buffers, which the
+    optimisers and ``load_state_dict`` change in place), and updates them all in one
+    ``torch._foreach_lerp_``. Same arithmetic, the same targets: only the number of Python
+    calls changes.
+
+    Args:
+        loss_module: the loss whose ``target_*_params`` follow its ``*_params``.
+        tau: the Polyak factor, in ``(0, 0.5]``, as ``SoftUpdate``'s ``tau``.
+    """
+
+    def __init__(self, loss_module: DDPGLoss, *, tau: float) -> None:
+        super().__init__(loss_module, tau=tau)
+
+    def init_(self) -> None:
+        super().init_()
+        pairs = [
+            (source, self._targets.get(("target_" + key[0], *key[1:])))
+            for key, source in self._sources.items(True, True, is_leaf=_is_tensor)
+            for key in [key if isinstance(key, tuple) else (key,)]
+        ]
+        self._flat_sources = [s.data for s, _ in pairs]
+        self._flat_targets = [t.data for _, t in pairs]
+
+    def step(self) -> None:
+        if not self.initialized:
+            raise RuntimeError("ForeachSoftUpdate.init_() must run before step()")
+        with torch.no_grad():
+            torch._foreach_lerp_(self._flat_targets, self._flat_sources, 1 - self.eps)
+
+
+def _is_tensor(cls: type) -> bool:
+    return issubclass(cls, torch.Tensor)

@@ -8,7 +8,8 @@ Every vehicle acts on its own local observation; the leader group and the follow
 have one actor and one critic (``MultiAgentMLP``, ``share_params=True``, ``centralized=False``),
 so the follower policy learned on ``paper-3`` drives formations of any size. One ``DDPGLoss``
 (with a penalty on the actor's pre-tanh output, ``formation.losses``),
-``SoftUpdate``, Adam pair and replay buffer per group. Every hyper-parameter is in
+``SoftUpdate`` (as one fused lerp, ``formation.losses.ForeachSoftUpdate``), Adam pair and replay
+buffer per group. Every hyper-parameter is in
 ``ddpg_formation.yaml``; the run's report is written under ``outputs/<run>/``.
 """
 
@@ -27,12 +28,12 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule
-from torchrl.objectives import SoftUpdate, ValueEstimators
+from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
 from formation.checkpoint import save_atomic
-from formation.losses import PreactivationPenaltyDDPGLoss, group_keys
+from formation.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import (
     CHECKPOINT_FORMAT,
     GROUPS,
@@ -287,7 +288,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
     teacher = cfg.loss.teacher_weight > 0
     for g in GROUPS:
         losses[g] = make_loss(cfg, g, actors[g], critics[g])
-        updaters[g] = SoftUpdate(losses[g], tau=cfg.loss.tau)
+        updaters[g] = ForeachSoftUpdate(losses[g], tau=cfg.loss.tau)
         optims[g] = make_optimizers(cfg, losses[g])
     buffers = {
         g: TensorDictReplayBuffer(

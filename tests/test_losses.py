@@ -1,13 +1,14 @@
-"""formation.losses: DDPGLoss with the penalty on the actor's pre-tanh output."""
+"""formation.losses: DDPGLoss with the penalty on the actor's pre-tanh output; the fused soft
+update."""
 
 import math
 
 import pytest
 import torch
-from torchrl.objectives import ValueEstimators
+from torchrl.objectives import SoftUpdate, ValueEstimators
 
 from formation import FormationEnv
-from formation.losses import PreactivationPenaltyDDPGLoss, group_keys
+from formation.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import NetworkConfig, make_actor, make_critic
 
 NET = NetworkConfig(num_cells=16, depth=1)
@@ -112,3 +113,28 @@ def test_without_a_teacher_key_there_is_no_teacher_term():
 def test_bad_teacher_settings_are_rejected(teacher, message):
     with pytest.raises(ValueError, match=message):
         _loss("followers", 0.0, **teacher)
+
+
+def test_foreach_soft_update_moves_the_loss_targets_as_soft_update_does():
+    fused, _, _ = _loss("followers", 0.0)
+    plain, _, _ = _loss("followers", 0.0)
+    fast, slow = ForeachSoftUpdate(fused, tau=0.1), SoftUpdate(plain, tau=0.1)
+    for loss in (fused, plain):  # the same step of the sources in both
+        torch.manual_seed(1)
+        with torch.no_grad():
+            for p in loss.actor_network_params.values(True, True):
+                p.add_(torch.randn_like(p))
+            for p in loss.value_network_params.values(True, True):
+                p.add_(torch.randn_like(p))
+    before = fused.target_actor_network_params.clone()
+    for _ in range(3):
+        fast.step()
+        slow.step()
+    targets = ("target_actor_network_params", "target_value_network_params")
+    for name in targets:
+        for key, value in getattr(plain, name).items(True, True):
+            torch.testing.assert_close(getattr(fused, name).get(key), value, rtol=0, atol=0)
+    # the targets the loss reads moved, by 1 - 0.9^3 of the way to the sources
+    key, moved = next(iter(fused.target_actor_network_params.items(True, True)))
+    source = fused.actor_network_params.get(key)
+    torch.testing.assert_close(moved, source + 0.9**3 * (before.get(key) - source))
