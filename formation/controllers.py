@@ -102,7 +102,9 @@ def free_heading(
     Every combination of a *dynamics* ``d`` (``turn_rate[d]``, ``turn_accel[d]``), a clearance
     *level* ``l`` (``inflation[l]``) and a candidate is scored ``|theta - desired| + turn_weight
     * |theta - heading| + 100 * (number of obstacles and walls blocking it) + level_cost * l +
-    dynamics_cost * d`` (angles in rad); the cheapest wins.
+    dynamics_cost * d`` (angles in rad); the cheapest wins. A vehicle whose desired heading is
+    free at the first level with the first dynamics keeps it without the search (it is the
+    cheapest then, for ``turn_weight <= 1`` and costs ``>= 0``): the same answer, for less work.
 
     Args:
         position: ``(B, K, 2)`` world frame, m (``K`` vehicles per env).
@@ -148,17 +150,134 @@ def free_heading(
     if target is not None:
         cap = torch.linalg.vector_norm(centre - target.to(centre), dim=-1) - target_margin
         big = torch.minimum(big, torch.maximum(cap, radius)[:, None, :])
-    # Candidates (B, K, C): desired, tangents of the first and last levels, fan.
     w = centre[:, None, :, :] - position[:, :, None, :]  # (B, K, M, 2)
     dist = torch.linalg.vector_norm(w, dim=-1).clamp_min(1e-6)  # (B, K, M)
+    want = desired.unsqueeze(-1)
+    paths = dict(
+        speed=speed,
+        turn_now=turn_now,
+        reach=reach,
+        arc_samples=arc_samples,
+        bound=bound,
+        wall_clearance=wall_clearance,
+        wall_reach=wall_reach,
+    )
+    if 0.0 <= turn_weight <= 1.0 and level_cost >= 0.0 and dynamics_cost >= 0.0:
+        search = _desired_blocked(
+            position, heading, want, centre, big, dist, active, inflation, rate, accel, paths
+        )
+    else:
+        search = torch.ones_like(desired, dtype=torch.bool)
+    heading_out = wrap_angle(desired)
+    level = torch.zeros_like(desired, dtype=torch.long)
+    dynamics = torch.zeros_like(desired, dtype=torch.long)
+    if not bool(search.any()):
+        return heading_out, level, dynamics
+    if not bool(search.all()):  # the searched vehicles alone, as a flat batch of one each
+        b, k = torch.nonzero(search, as_tuple=True)
+
+        def pick(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x[b, k].unsqueeze(1)
+
+        position, heading, want, w, dist = map(pick, (position, heading, want, w, dist))
+        paths.update(speed=pick(speed), turn_now=pick(turn_now), reach=pick(reach))
+        centre, big, active = centre[b], big[b], active[b]
+    # Candidates (B, K, C): desired, tangents of the first and last levels, fan.
     bearing = torch.atan2(w[..., 1], w[..., 0]).unsqueeze(-2)  # (B, K, 1, M)
     levels = [0] if n_lvl == 1 else [0, n_lvl - 1]
     ratio = (big[:, None, levels] + aim_margin) / dist.unsqueeze(-2)  # (B, K, 1|2, M)
     half = torch.asin(ratio.clamp(max=1.0)) + (1.0 - 1.0 / ratio.clamp_min(1.0)).clamp(max=0.5)
-    want = desired.unsqueeze(-1)
     cands = torch.cat(
         ((bearing + half).flatten(-2), (bearing - half).flatten(-2), want, want + fan), dim=-1
     )  # (B, K, C)
+    n_blocked, turn = _blocking(
+        position, heading, cands, centre, big, dist, active, inflation, rate, accel, **paths
+    )
+    cost = (
+        (wrap_angle(cands - want).abs() + turn_weight * turn.abs())[:, :, None, None, :]
+        + n_blocked
+        + level_cost * torch.arange(n_lvl, device=dev, dtype=dt)[:, None]
+        + dynamics_cost * torch.arange(n_dyn, device=dev, dtype=dt)[:, None, None]
+    )  # (B, K, D, L, C)
+    best = cost.flatten(-3).argmin(-1)  # (B, K)
+    n_c = cands.shape[-1]
+    choice = torch.gather(cands, -1, (best % n_c).unsqueeze(-1)).squeeze(-1)
+    found = (wrap_angle(choice), (best // n_c) % n_lvl, best // (n_c * n_lvl))
+    if bool(search.all()):
+        return found
+    outs = (heading_out, level, dynamics)
+    return tuple(out.index_put((b, k), x.squeeze(1)) for out, x in zip(outs, found, strict=True))
+
+
+def _desired_blocked(
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    want: torch.Tensor,
+    centre: torch.Tensor,
+    big: torch.Tensor,
+    dist: torch.Tensor,
+    active: torch.Tensor,
+    inflation: torch.Tensor,
+    rate: torch.Tensor,
+    accel: torch.Tensor,
+    paths: dict,
+) -> torch.Tensor:
+    """``(B, K)`` True where a disc or a wall blocks the desired heading ``want`` ``(B, K, 1)``
+    at the first clearance level with the first dynamics (the arguments as for
+    :func:`_blocking`, every level and dynamics given). Where it is free it is
+    :func:`free_heading`'s answer: every other candidate costs at least its turn away from it
+    (``turn_weight <= 1``), and the other levels and dynamics cost ``>= 0`` more."""
+    blocked, _ = _blocking(
+        position,
+        heading,
+        want,
+        centre,
+        big[:, :1],
+        dist,
+        active,
+        inflation[:1],
+        rate[:1],
+        accel[:1],
+        **paths,
+    )
+    return blocked[..., 0, 0, 0] > 0
+
+
+def _blocking(
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    cands: torch.Tensor,
+    centre: torch.Tensor,
+    big: torch.Tensor,
+    dist: torch.Tensor,
+    active: torch.Tensor,
+    inflation: torch.Tensor,
+    rate: torch.Tensor,
+    accel: torch.Tensor,
+    *,
+    speed: torch.Tensor,
+    turn_now: torch.Tensor | None,
+    reach: torch.Tensor,
+    arc_samples: int,
+    bound: float | None,
+    wall_clearance: float | None,
+    wall_reach: float | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """What blocks each candidate path of :func:`free_heading`, for every dynamics and level.
+
+    Args:
+        position: ``(B, K, 2)`` m; heading: ``(B, K)`` rad; cands: ``(B, K, C)`` candidate
+            headings, rad; centre: ``(B, M, 2)`` m; big: ``(B, L, M)`` inflated radii, m;
+            dist: ``(B, K, M)`` distances to the centres, m; active: ``(B, M)``;
+            inflation: ``(L,)`` m; rate, accel: ``(D, 1)`` rad/s, rad/s^2; the rest as for
+            :func:`free_heading`.
+
+    Returns:
+        ``(cost, turn)``: ``(B, K, D, L, C)`` the blocking cost (``_BLOCKED_COST`` plus the
+        depth, m, per blocking disc and per wall; 0: free) and ``(B, K, C)`` each candidate's
+        turn from ``heading``, rad.
+    """
+    n_dyn = rate.shape[0]
     u = torch.stack((torch.cos(cands), torch.sin(cands)), dim=-1)  # (B, K, C, 2)
     turn = wrap_angle(cands - heading.unsqueeze(-1))  # (B, K, C)
     u = u.unsqueeze(2).expand(-1, -1, n_dyn, -1, -1)  # (B, K, D, C, 2)
@@ -177,7 +296,7 @@ def free_heading(
         points = None
         start = position[:, :, None, None, :].expand_as(u)
         seg_start, seg_dir, seg_len = start.unsqueeze(-2), u.unsqueeze(-2), length
-    # Only the discs that some path can reach can block one: keep those (the candidates above
+    # Only the discs that some path can reach can block one: keep those (the candidates
     # came from every disc). Exact: a disc farther than the longest path plus its largest
     # inflated radius blocks nothing and costs nothing.
     centre, big, dist, active = _reachable_discs(
@@ -205,16 +324,7 @@ def free_heading(
         )  # (B, K, 1, L, 1)
         over = (far.unsqueeze(3) - allowed).clamp_min(0.0)
         n_blocked = n_blocked + torch.where(over > 0, _BLOCKED_COST + over, 0.0)
-    cost = (
-        (wrap_angle(cands - want).abs() + turn_weight * turn.abs())[:, :, None, None, :]
-        + n_blocked
-        + level_cost * torch.arange(n_lvl, device=dev, dtype=dt)[:, None]
-        + dynamics_cost * torch.arange(n_dyn, device=dev, dtype=dt)[:, None, None]
-    )  # (B, K, D, L, C)
-    best = cost.flatten(-3).argmin(-1)  # (B, K)
-    n_c = cands.shape[-1]
-    choice = torch.gather(cands, -1, (best % n_c).unsqueeze(-1)).squeeze(-1)
-    return wrap_angle(choice), (best // n_c) % n_lvl, best // (n_c * n_lvl)
+    return n_blocked, turn
 
 
 def _turn_paths(

@@ -219,6 +219,55 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
     assert not torch.allclose(pruned[0], controllers.wrap_angle(kw["desired"]))
 
 
+def test_free_heading_searches_only_where_the_desired_heading_is_blocked(monkeypatch):
+    """A vehicle whose desired heading is free at the first level and dynamics keeps it
+    without the search: the same headings, levels and dynamics as searching every vehicle."""
+    g = torch.Generator().manual_seed(5)
+    b, k, m = 64, 3, 24
+    position = (torch.rand(b, k, 2, generator=g) - 0.5) * 400.0
+    obstacles = torch.cat(
+        (
+            (torch.rand(b, m, 2, generator=g) - 0.5) * 500.0,
+            torch.rand(b, m, 1, generator=g) * 25.0,
+        ),
+        dim=-1,
+    )
+    speed = 2.0 + torch.rand(b, k, generator=g) * 10.0
+    kw = dict(
+        desired=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
+        heading=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
+        speed=speed,
+        obstacles=obstacles,
+        inflation=torch.tensor([20.0, 6.5]),
+        reach=speed * 5.0 + 6.5,
+        turn_rate=torch.tensor([0.3, 1.0]),
+        turn_accel=torch.tensor([0.5, 10.0]),
+        turn_now=torch.randn(b, k, generator=g) * 0.2,
+        target=torch.tensor([100.0, 100.0]),
+        bound=250.0,
+        level_cost=0.3,
+        dynamics_cost=1.5,
+    )
+    searched = []
+    real = controllers._desired_blocked
+
+    def record(*args):
+        searched.append(real(*args))
+        return searched[-1]
+
+    monkeypatch.setattr(controllers, "_desired_blocked", record)
+    skipped = free_heading(position, **kw)
+    assert 0 < int(searched[0].sum()) < b * k  # some vehicles are searched, some are not
+    monkeypatch.setattr(controllers, "_desired_blocked", lambda *a: torch.ones(b, k, dtype=bool))
+    every = free_heading(position, **kw)
+    for x, y in zip(skipped, every, strict=True):
+        assert torch.equal(x, y)
+    # the skipped ones keep their desired heading, at the first level and dynamics
+    kept = ~searched[0]
+    assert torch.equal(skipped[0][kept], controllers.wrap_angle(kw["desired"])[kept])
+    assert not skipped[1][kept].any() and not skipped[2][kept].any()
+
+
 def test_docstring_examples():
     result = doctest.testmod(controllers, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
