@@ -6,7 +6,9 @@
 Two numbers, on the recipe's training env (``recipes/ddpg_formation.yaml``'s ``env`` section):
 
 * labelling one batch: :meth:`~formation.controllers.ClassicalController.follower_actions`
-  on states of a rollout (the classical followers drive, with noise, so that obstacles are met);
+  on states of a rollout (the classical followers drive, with noise, so that obstacles are met;
+  with ``--checkpoint``, the states a trained recipe policy visits with noise 0.2 on its
+  actions, as in training late in a run);
 * a partial reset of ``--reset`` envs of the batch through the labelled ``TransformedEnv``
   (the env's own reset included), and the same reset of the bare env; the difference is what
   the labels add to a reset.
@@ -33,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from formation.controllers import ClassicalController  # noqa: E402
 from formation.env import FormationEnv  # noqa: E402
+from formation.models import load_policy  # noqa: E402
 from formation.teacher import ClassicalFollowerLabels  # noqa: E402
 
 
@@ -52,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--states", type=int, default=30, help="rollout states labelled")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument(
+        "--checkpoint", default=None, help="a recipe checkpoint whose policy drives the rollout"
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -59,11 +65,20 @@ def main(argv: list[str] | None = None) -> int:
     base = FormationEnv(cfg["formation"], num_envs=args.envs, seed=0, **cfg["overrides"])
     controller = ClassicalController(base)
     gen = torch.Generator().manual_seed(0)
+    policy = load_policy(args.checkpoint, base) if args.checkpoint else None
     td, states = base.reset(), []
     for t in range(10 * args.states):
-        noise = torch.rand(*td["followers", "slot"].shape, generator=gen) * 2 - 1
-        td["followers", "action"] = 0.7 * controller.follower_actions(td) + 0.3 * noise
-        td["leader", "action"] = torch.rand(args.envs, 1, 1, generator=gen) * 2 - 1
+        if policy is None:
+            noise = torch.rand(*td["followers", "slot"].shape, generator=gen) * 2 - 1
+            td["followers", "action"] = 0.7 * controller.follower_actions(td) + 0.3 * noise
+            td["leader", "action"] = torch.rand(args.envs, 1, 1, generator=gen) * 2 - 1
+        else:
+            with torch.no_grad():
+                td = policy(td)
+            for group in ("leader", "followers"):
+                action = td[group, "action"]
+                noise = torch.randn(action.shape, generator=gen)
+                td[group, "action"] = (action + 0.2 * noise).clamp(-1, 1)
         td = step_mdp(base.step(td))
         if t % 10 == 0:
             states.append(td.clone())

@@ -42,6 +42,7 @@ class OptimSection:
     actor_lr: float = MISSING
     critic_lr: float = MISSING
     updates_per_batch: int = MISSING
+    leader_updates_per_batch: int | None = MISSING
     max_grad_norm: float = MISSING
     weight_decay: float = MISSING
     fused: bool = MISSING

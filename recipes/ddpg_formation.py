@@ -70,6 +70,8 @@ def check_config(cfg: DictConfig) -> None:
         "buffer.batch_size": cfg.buffer.batch_size,
         "optim.updates_per_batch": cfg.optim.updates_per_batch,
     }
+    if cfg.optim.leader_updates_per_batch is not None:
+        positive["optim.leader_updates_per_batch"] = cfg.optim.leader_updates_per_batch
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
@@ -160,6 +162,14 @@ def group_batch(batch, group: str, teacher: bool = False):
     if teacher:
         keys.append(TEACHER_KEY)
     return batch.select(*keys).reshape(-1)
+
+
+def updates_per_batch(cfg: DictConfig, group: str) -> int:
+    """Gradient steps of ``group`` per iteration: ``optim.updates_per_batch``, or the leader's
+    ``optim.leader_updates_per_batch`` where set."""
+    if group == "leader" and cfg.optim.leader_updates_per_batch is not None:
+        return cfg.optim.leader_updates_per_batch
+    return cfg.optim.updates_per_batch
 
 
 def make_loss(cfg: DictConfig, group: str, actor, critic) -> PreactivationPenaltyDDPGLoss:
@@ -404,7 +414,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 buffers[g].extend(group_batch(batch, g, teacher and g == "followers"))
                 if frames < cfg.collector.init_random_frames:
                     continue
-                for _ in range(cfg.optim.updates_per_batch):
+                for _ in range(updates_per_batch(cfg, g)):
                     values = gradient_step(cfg, losses[g], optims[g], buffers[g].sample())
                     updaters[g].step()
                     n_updates += 1

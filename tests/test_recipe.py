@@ -197,6 +197,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ),
         ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
         ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
+        ("optim.leader_updates_per_batch=0", "optim.leader_updates_per_batch must be > 0"),
         (
             "env.mix_formations=[recipes/formations/chain-3.yaml]",
             "loss.teacher_weight > 0 needs env.mix_formations=[]",
@@ -236,6 +237,25 @@ def test_same_seed_same_losses(tmp_path):
         with_penalty = [r[f"loss/{g}/actor"] for r in histories[0] if f"loss/{g}/actor" in r]
         without = [r[f"loss/{g}/actor"] for r in plain if f"loss/{g}/actor" in r]
         assert with_penalty and with_penalty != without
+
+
+def test_leader_updates_per_batch_sets_the_leaders_gradient_steps(tmp_path):
+    """optim.leader_updates_per_batch=1 beside the followers' 2: 3 gradient steps per
+    iteration instead of 4, and another leader training."""
+    run(*SHORT, f"output_dir={tmp_path / 'one'}", "optim.leader_updates_per_batch=1")
+    run(*SHORT, f"output_dir={tmp_path / 'two'}")
+    steps = {
+        name: json.loads((tmp_path / name / "timing.json").read_text())["gradient_updates"]
+        for name in ("one", "two")
+    }
+    # 120 frames in 40-frame batches: 3 iterations, each with updates (the 40 random frames
+    # are the first batch, which the updates follow)
+    assert steps == {"one": 3 * (1 + 2), "two": 3 * (2 + 2)}
+    one, two = (
+        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["history"]
+        for name in ("one", "two")
+    )
+    assert [r.get("loss/leader/actor") for r in one] != [r.get("loss/leader/actor") for r in two]
 
 
 def test_fused_optimiser_makes_the_same_update(tmp_path):
