@@ -135,13 +135,11 @@ class ForeachSoftUpdate(SoftUpdate):
 
     def init_(self) -> None:
         super().init_()
-        pairs = [
-            (source, self._targets.get(("target_" + key[0], *key[1:])))
-            for key, source in self._sources.items(True, True, is_leaf=_is_tensor)
-            for key in [key if isinstance(key, tuple) else (key,)]
-        ]
-        self._flat_sources = [s.data for s, _ in pairs]
-        self._flat_targets = [t.data for _, t in pairs]
+        self._flat_sources, self._flat_targets = [], []
+        for key, source in self._sources.items(True, True, is_leaf=_is_tensor):
+            key = key if isinstance(key, tuple) else (key,)
+            self._flat_sources.append(source.data)
+            self._flat_targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
 
     def step(self) -> None:
         if not self.initialized:
