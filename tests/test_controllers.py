@@ -174,11 +174,10 @@ def test_free_heading_goes_around_a_disc_and_keeps_a_free_bearing():
     assert chosen.item() == pytest.approx(0.0)
 
 
-def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
-    """The search drops the discs beyond every path's reach before the distance tests: the
-    same headings, levels and dynamics as with every disc tested."""
-    g = torch.Generator().manual_seed(3)
-    b, k, m = 64, 3, 24
+def _random_search(seed: int, b: int = 64, k: int = 3, m: int = 24):
+    """``(position, free_heading keywords, generator)`` of ``b`` envs of ``k`` vehicles among
+    ``m`` random discs on a 500 m map, two levels and two dynamics."""
+    g = torch.Generator().manual_seed(seed)
     position = (torch.rand(b, k, 2, generator=g) - 0.5) * 400.0
     obstacles = torch.cat(
         (
@@ -187,7 +186,6 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
         ),
         dim=-1,
     )
-    obstacles[:, ::5, 2] = 0.0  # some inactive discs
     speed = 2.0 + torch.rand(b, k, generator=g) * 10.0
     kw = dict(
         desired=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
@@ -202,6 +200,15 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
         level_cost=0.3,
         dynamics_cost=1.5,
     )
+    return position, kw, g
+
+
+def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
+    """The search drops the discs beyond every path's reach before the distance tests: the
+    same headings, levels and dynamics as with every disc tested."""
+    m = 24
+    position, kw, _ = _random_search(3, m=m)
+    kw["obstacles"][:, ::5, 2] = 0.0  # some inactive discs
     pruned = free_heading(position, **kw)
     kept = []
     real = controllers._reachable_discs
@@ -222,32 +229,9 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
 def test_free_heading_searches_only_where_the_desired_heading_is_blocked(monkeypatch):
     """A vehicle whose desired heading is free at the first level and dynamics keeps it
     without the search: the same headings, levels and dynamics as searching every vehicle."""
-    g = torch.Generator().manual_seed(5)
-    b, k, m = 64, 3, 24
-    position = (torch.rand(b, k, 2, generator=g) - 0.5) * 400.0
-    obstacles = torch.cat(
-        (
-            (torch.rand(b, m, 2, generator=g) - 0.5) * 500.0,
-            torch.rand(b, m, 1, generator=g) * 25.0,
-        ),
-        dim=-1,
-    )
-    speed = 2.0 + torch.rand(b, k, generator=g) * 10.0
-    kw = dict(
-        desired=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
-        heading=(torch.rand(b, k, generator=g) - 0.5) * 2 * math.pi,
-        speed=speed,
-        obstacles=obstacles,
-        inflation=torch.tensor([20.0, 6.5]),
-        reach=speed * 5.0 + 6.5,
-        turn_rate=torch.tensor([0.3, 1.0]),
-        turn_accel=torch.tensor([0.5, 10.0]),
-        turn_now=torch.randn(b, k, generator=g) * 0.2,
-        target=torch.tensor([100.0, 100.0]),
-        bound=250.0,
-        level_cost=0.3,
-        dynamics_cost=1.5,
-    )
+    b, k = 64, 3
+    position, kw, g = _random_search(5, b=b, k=k)
+    kw.update(turn_now=torch.randn(b, k, generator=g) * 0.2, target=torch.tensor([100.0, 100.0]))
     searched = []
     real = controllers._desired_blocked
 
