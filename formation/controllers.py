@@ -173,7 +173,8 @@ def free_heading(
     dynamics = torch.zeros_like(desired, dtype=torch.long)
     if not bool(search.any()):
         return heading_out, level, dynamics
-    if not bool(search.all()):  # the searched vehicles alone, as a flat batch of one each
+    every = bool(search.all())
+    if not every:  # the searched vehicles alone, as a flat batch of one each
         b, k = torch.nonzero(search, as_tuple=True)
 
         def pick(x: torch.Tensor | None) -> torch.Tensor | None:
@@ -203,7 +204,7 @@ def free_heading(
     n_c = cands.shape[-1]
     choice = torch.gather(cands, -1, (best % n_c).unsqueeze(-1)).squeeze(-1)
     found = (wrap_angle(choice), (best // n_c) % n_lvl, best // (n_c * n_lvl))
-    if bool(search.all()):
+    if every:
         return found
     outs = (heading_out, level, dynamics)
     return tuple(out.index_put((b, k), x.squeeze(1)) for out, x in zip(outs, found, strict=True))

@@ -125,28 +125,17 @@ class ForeachSoftUpdate(SoftUpdate):
     ``torch._foreach_lerp_``. Same arithmetic, the same targets: only the number of Python
     calls changes.
 
-    Args:
-        loss_module: the loss whose ``target_*_params`` follow its ``*_params``.
-        tau: the Polyak factor, in ``(0, 0.5]``, as ``SoftUpdate``'s ``tau``.
+    Takes ``SoftUpdate``'s arguments (``loss_module``, and ``tau`` or ``eps``).
     """
 
-    def __init__(self, loss_module: DDPGLoss, *, tau: float) -> None:
-        super().__init__(loss_module, tau=tau)
-
     def init_(self) -> None:
-        super().init_()
+        super().init_()  # SoftUpdate's constructor calls it: the lists exist before any step
         self._flat_sources, self._flat_targets = [], []
-        for key, source in self._sources.items(True, True, is_leaf=_is_tensor):
+        for key, source in self._sources.items(True, True):
             key = key if isinstance(key, tuple) else (key,)
             self._flat_sources.append(source.data)
             self._flat_targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
 
     def step(self) -> None:
-        if not self.initialized:
-            raise RuntimeError("ForeachSoftUpdate.init_() must run before step()")
         with torch.no_grad():
             torch._foreach_lerp_(self._flat_targets, self._flat_sources, 1 - self.eps)
-
-
-def _is_tensor(cls: type) -> bool:
-    return issubclass(cls, torch.Tensor)
