@@ -90,6 +90,7 @@ class EvalSection:
     selection_formations: list[str] = MISSING
     keep_validated: bool = MISSING
     average_fraction: float = MISSING
+    snapshot_interval_frames: int | None = MISSING
     formations: list[str] = MISSING
     num_layouts: int = MISSING
     compare_classical: bool = MISSING

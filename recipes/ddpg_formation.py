@@ -70,6 +70,11 @@ def check_config(cfg: DictConfig) -> None:
         "buffer.batch_size": cfg.buffer.batch_size,
         "optim.updates_per_batch": cfg.optim.updates_per_batch,
     }
+    if (cfg.eval.snapshot_interval_frames or 0) < 0:
+        raise ValueError(
+            "eval.snapshot_interval_frames must be >= 0 or null, "
+            f"got {cfg.eval.snapshot_interval_frames}"
+        )
     if cfg.optim.leader_updates_per_batch is not None:
         positive["optim.leader_updates_per_batch"] = cfg.optim.leader_updates_per_batch
     for key, value in positive.items():
@@ -373,6 +378,17 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         if cfg.eval.interval_frames
         else None
     )
+    # eval.average_fraction > 0: a snapshot of the actors for the average every this many frames
+    snapshot_every = (
+        cfg.eval.interval_frames
+        if cfg.eval.snapshot_interval_frames is None
+        else cfg.eval.snapshot_interval_frames
+    )
+    next_snapshot = (
+        (frames // snapshot_every + 1) * snapshot_every
+        if snapshot_every and cfg.eval.average_fraction > 0
+        else None
+    )
     next_ckpt = (
         (frames // cfg.checkpoint.interval_frames + 1) * cfg.checkpoint.interval_frames
         if cfg.checkpoint.interval_frames
@@ -430,22 +446,23 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
             train_time = time.perf_counter() - start
             row["time_s"] = train_time
 
+            if next_snapshot is not None and frames >= next_snapshot:
+                next_snapshot += snapshot_every
+                weights = {
+                    g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
+                    for g in GROUPS
+                }
+                oldest = averaging_window_start(
+                    frames, cfg.collector.total_frames, cfg.eval.average_fraction
+                )
+                snapshots = [
+                    s
+                    for s in [*snapshots, {"frames": frames, "actors": weights}]
+                    if s["frames"] >= oldest
+                ]
+                averaged = average_weights([s["actors"] for s in snapshots])
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
-                if cfg.eval.average_fraction > 0:
-                    weights = {
-                        g: {k: v.detach().clone() for k, v in actors[g].state_dict().items()}
-                        for g in GROUPS
-                    }
-                    oldest = averaging_window_start(
-                        frames, cfg.collector.total_frames, cfg.eval.average_fraction
-                    )
-                    snapshots = [
-                        s
-                        for s in [*snapshots, {"frames": frames, "actors": weights}]
-                        if s["frames"] >= oldest
-                    ]
-                    averaged = average_weights([s["actors"] for s in snapshots])
                 result = validate(deployed(), base_env.config, cfg)
                 evals.append({"frames": frames, "time_s": train_time, **result})
                 row["eval/success"] = result["success"]

@@ -198,6 +198,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
         ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
         ("optim.leader_updates_per_batch=0", "optim.leader_updates_per_batch must be > 0"),
+        ("eval.snapshot_interval_frames=-1", "eval.snapshot_interval_frames must be >= 0"),
         (
             "env.mix_formations=[recipes/formations/chain-3.yaml]",
             "loss.teacher_weight > 0 needs env.mix_formations=[]",
@@ -256,6 +257,30 @@ def test_leader_updates_per_batch_sets_the_leaders_gradient_steps(tmp_path):
         for name in ("one", "two")
     )
     assert [r.get("loss/leader/actor") for r in one] != [r.get("loss/leader/actor") for r in two]
+
+
+def test_snapshot_interval_sets_the_averaged_weights_without_changing_training(tmp_path):
+    """eval.snapshot_interval_frames takes the average's snapshots without a validation; the
+    training (every logged loss) is that of a run without them."""
+    common = [*SHORT, "collector.total_frames=160", "eval.average_fraction=1.0"]
+    run(*common, f"output_dir={tmp_path / 'snap'}", "eval.snapshot_interval_frames=40")
+    run(*common, f"output_dir={tmp_path / 'none'}")
+    snap, none = (
+        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+        for name in ("snap", "none")
+    )
+    assert [s["frames"] for s in snap["snapshots"]] == [40, 80, 120, 160]
+    assert none["snapshots"] == []  # eval.interval_frames=0 and no snapshot interval: none
+    for g in ("leader", "followers"):
+        newest = snap["snapshots"][-1]["actors"][g]
+        for k, v in snap["actors"][g].items():
+            mean = torch.stack([s["actors"][g][k] for s in snap["snapshots"]]).mean(0)
+            torch.testing.assert_close(v, mean)
+        assert any(not torch.equal(v, newest[k]) for k, v in snap["actors"][g].items())
+    untimed = [
+        [{k: v for k, v in r.items() if k != "time_s"} for r in c["history"]] for c in (snap, none)
+    ]
+    assert untimed[0] == untimed[1]
 
 
 def test_fused_optimiser_makes_the_same_update(tmp_path):
