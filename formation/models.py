@@ -140,7 +140,7 @@ def average_weights(
 
 
 def averaging_window_start(frames: int, total_frames: int, fraction: float) -> float:
-    """The frame count from which validated snapshots enter the weight average.
+    """The frame count from which snapshots enter the weight average.
 
     The window is the last ``fraction`` of the planned training, ``total_frames`` env steps;
     until a run reaches it (or if a time budget stops it before), the start is ``frames``
@@ -148,7 +148,7 @@ def averaging_window_start(frames: int, total_frames: int, fraction: float) -> f
     in the snapshots of its first frames, taken before the followers hold their slots.
 
     Args:
-        frames: env steps collected so far, at the validation that takes the newest snapshot.
+        frames: env steps collected so far, when the newest snapshot is taken.
         total_frames: env steps the run is set to collect (the recipe's
             ``collector.total_frames``).
         fraction: share of ``total_frames`` averaged, in [0, 1] (``eval.average_fraction``).

@@ -130,12 +130,13 @@ def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
     """
     if len(snapshot_frames) > 1:
         return (
-            f"Its policy is the mean of the actor weights of {len(snapshot_frames)} validations "
-            f"({snapshot_frames[0]} to {snapshot_frames[-1]} frames; `eval.average_fraction`)."
+            f"Its policy is the mean of the actor weights of {len(snapshot_frames)} snapshots "
+            f"({snapshot_frames[0]} to {snapshot_frames[-1]} frames; `eval.average_fraction`, "
+            "`eval.snapshot_interval_frames`)."
         )
     if snapshot_frames:
         return (
-            f"Its policy is the actor weights of the validation at {snapshot_frames[0]} frames, "
+            f"Its policy is the actor weights of the snapshot at {snapshot_frames[0]} frames, "
             "the only one in the averaging window (`eval.average_fraction`, a share of "
             "`collector.total_frames`)."
         )

@@ -316,7 +316,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
-    # eval.average_fraction > 0: {"frames", "actors"} of the validations in the last share of
+    # eval.average_fraction > 0: {"frames", "actors"} of the snapshots in the last share of
     # collector.total_frames (the latest alone before that, averaging_window_start), and their
     # mean, the policy every checkpoint deploys (None: current weights)
     snapshots, averaged = [], None

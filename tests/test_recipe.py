@@ -67,6 +67,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
         "eval.keep_validated=true",
         "eval.average_fraction=1.0",
+        "eval.snapshot_interval_frames=null",  # a snapshot at each validation
         "loss.preactivation_weight.leader=0.01",
         "loss.preactivation_weight.followers=0",  # the path without the penalty
     )
@@ -108,7 +109,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         torch.testing.assert_close(first, kept["actors"]["followers"][k])
     best = [s["frames"] for s in torch.load(out / "best.pt", weights_only=True)["snapshots"]]
     assert (
-        f"({best[0]} to {best[-1]} frames; `eval.average_fraction`)"
+        f"({best[0]} to {best[-1]} frames; `eval.average_fraction`"
         in (out / "report.md").read_text()
     )
     live = last["losses"]["followers"]
@@ -132,6 +133,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         "collector.total_frames=240",
         f"checkpoint.resume={out / 'checkpoint.pt'}",
         "eval.interval_frames=80",
+        "eval.snapshot_interval_frames=null",
         "eval.average_fraction=0.5",
         "eval.render=false",
         "eval.compare_classical=false",
@@ -264,7 +266,7 @@ def test_snapshot_interval_sets_the_averaged_weights_without_changing_training(t
     training (every logged loss) is that of a run without them."""
     common = [*SHORT, "collector.total_frames=160", "eval.average_fraction=1.0"]
     run(*common, f"output_dir={tmp_path / 'snap'}", "eval.snapshot_interval_frames=40")
-    run(*common, f"output_dir={tmp_path / 'none'}")
+    run(*common, f"output_dir={tmp_path / 'none'}", "eval.snapshot_interval_frames=null")
     snap, none = (
         torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
         for name in ("snap", "none")
