@@ -80,7 +80,7 @@ eval:
   selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
   selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): best.pt by the mean score
   keep_validated: false      # also keep each validated policy as <run>/validated/<frames>.pt
-  average_fraction: 0.77     # policy = mean actor weights of the validations in the last 77 % of total_frames, from 256,000 (before: the latest; 0: current; docs/training.md)
+  average_fraction: 0.77     # policy = mean actor weights of the snapshots in the last 77 % of total_frames, from 256,000 (before: the latest; 0: current; docs/training.md)
   snapshot_interval_frames: 16000  # the average's snapshots every this many env steps, validated or not: runs stopped at 288,000 frames, recursive-27 55 -> 63 % over 4 seeds (null: at validations; docs/training.md)
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
