@@ -74,6 +74,8 @@ class ExplorationSection:
     sigma_init: float = MISSING
     sigma_end: float = MISSING
     annealing_fraction: float = MISSING
+    teacher_share_init: float = MISSING
+    teacher_share_fraction: float = MISSING
 
 
 @dataclass

@@ -45,7 +45,7 @@ from formation.models import (
     make_critic,
 )
 from formation.recipe_config import register_schema
-from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels
+from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels, TeacherActionMix
 from formation.tree import as_formation
 
 register_schema()
@@ -110,6 +110,21 @@ def check_config(cfg: DictConfig) -> None:
                 f"env.mix_formations: {name!r} is one of eval.formations; the evaluated "
                 "formations stay out of training"
             )
+    if not 0.0 <= cfg.exploration.teacher_share_init <= 1.0:
+        raise ValueError(
+            "exploration.teacher_share_init must lie in [0, 1], "
+            f"got {cfg.exploration.teacher_share_init}"
+        )
+    if not 0.0 < cfg.exploration.teacher_share_fraction <= 1.0:
+        raise ValueError(
+            "exploration.teacher_share_fraction must lie in (0, 1], "
+            f"got {cfg.exploration.teacher_share_fraction}"
+        )
+    if cfg.exploration.teacher_share_init > 0 and cfg.loss.teacher_weight <= 0:
+        raise ValueError(
+            "exploration.teacher_share_init > 0 needs loss.teacher_weight > 0: the teacher's "
+            "actions are the labels that the teacher term computes"
+        )
     if cfg.loss.teacher_weight > 0 and cfg.env.mix_formations:
         raise ValueError(
             "loss.teacher_weight > 0 needs env.mix_formations=[]: the classical teacher follows "
@@ -295,7 +310,22 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         )
         for g in GROUPS
     }
-    explore = TensorDictSequential(*(TensorDictSequential(actors[g], noise[g]) for g in GROUPS))
+    # exploration.teacher_share_init > 0: a share of the followers' steps execute the teacher's
+    # action (before the noise), falling to 0
+    mix = (
+        TeacherActionMix(
+            cfg.exploration.teacher_share_init,
+            max(1, int(cfg.exploration.teacher_share_fraction * iterations)),
+        )
+        if cfg.exploration.teacher_share_init > 0
+        else None
+    )
+    explore = TensorDictSequential(
+        *(
+            TensorDictSequential(actors[g], *([mix] if mix and g == "followers" else []), noise[g])
+            for g in GROUPS
+        )
+    )
     with torch.no_grad():  # materialise every network once on a real TensorDict
         explore(env.reset())
 
@@ -329,6 +359,13 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 for group in opt.param_groups:  # this config's kernel, not the checkpoint's
                     group["fused"] = cfg.optim.fused or None
             noise[g].sigma.copy_(ckpt["sigma"][g])
+        if mix is not None:
+            if ckpt.get("teacher_share") is None:
+                raise ValueError(
+                    f"{cfg.checkpoint.resume} was trained without exploration.teacher_share_init;"
+                    " resume it with exploration.teacher_share_init=0"
+                )
+            mix.share.copy_(ckpt["teacher_share"])
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
         train_time = ckpt["counters"]["train_time_s"]
         history, evals = ckpt["history"], ckpt["evals"]
@@ -357,6 +394,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                     g: {k: o.state_dict() for k, o in optims[g].items()} for g in GROUPS
                 },
                 "sigma": {g: noise[g].sigma.detach().clone() for g in GROUPS},
+                "teacher_share": None if mix is None else mix.share.detach().clone(),
                 "counters": {"frames": frames, "iteration": iteration, "train_time_s": train_time},
                 "history": history,
                 "evals": evals,
@@ -441,6 +479,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                     row[f"loss/{g}/teacher"] = float(values["loss_teacher"])
                 noise[g].step(1)
                 row[f"train/{g}/sigma"] = float(noise[g].sigma)
+                if mix is not None and g == "followers":
+                    mix.step(1)
+                    row["train/followers/teacher_share"] = float(mix.share)
             t_updates += time.perf_counter() - t0
             collector.update_policy_weights_()
             train_time = time.perf_counter() - start

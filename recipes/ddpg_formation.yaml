@@ -69,6 +69,8 @@ exploration:
   sigma_init: 0.5            # Gaussian action noise at the start (actions in [-1, 1])
   sigma_end: 0.05            # noise after annealing
   annealing_fraction: 0.6    # share of the iterations over which sigma falls linearly
+  teacher_share_init: 0.0    # share of follower steps that execute the teacher's action (needs loss.teacher_weight > 0; 0: off) ...
+  teacher_share_fraction: 0.2  # ... falling linearly to 0 over this share of the iterations
 
 train:
   time_budget_s: 690.0       # stop collecting after this many seconds (0: no limit): keeps the default run under 15 min

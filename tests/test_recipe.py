@@ -201,6 +201,11 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
         ("optim.leader_updates_per_batch=0", "optim.leader_updates_per_batch must be > 0"),
         ("eval.snapshot_interval_frames=-1", "eval.snapshot_interval_frames must be >= 0"),
+        ("exploration.teacher_share_init=1.5", "exploration.teacher_share_init must lie in [0, 1]"),
+        (
+            "exploration.teacher_share_fraction=0",
+            "exploration.teacher_share_fraction must lie in (0, 1]",
+        ),
         (
             "env.mix_formations=[recipes/formations/chain-3.yaml]",
             "loss.teacher_weight > 0 needs env.mix_formations=[]",
@@ -329,3 +334,41 @@ def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
     assert not any("loss/followers/teacher" in r for r in plain)
     actor = [r["loss/followers/actor"] for r in history if "loss/followers/actor" in r]
     assert actor != [r["loss/followers/actor"] for r in plain if "loss/followers/actor" in r]
+
+
+def test_teacher_share_executes_the_labels_while_it_lasts(tmp_path):
+    """exploration.teacher_share_init > 0: the share is logged as it falls to 0 over its
+    fraction of the iterations and checkpointed; the collected data, and so the losses,
+    differ from a run without it; it needs the teacher's labels."""
+    common = [*SHORT, "collector.total_frames=200", "exploration.teacher_share_fraction=0.5"]
+    run(*common, f"output_dir={tmp_path / 'mix'}", "exploration.teacher_share_init=1.0")
+    run(*common, f"output_dir={tmp_path / 'off'}")
+    mix, off = (
+        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+        for name in ("mix", "off")
+    )
+    # 5 iterations: int(0.5 * 5) = 2 steps from 1.0 to 0, one step after each iteration
+    assert [r["train/followers/teacher_share"] for r in mix["history"]] == [0.5, 0, 0, 0, 0]
+    assert float(mix["teacher_share"]) == 0.0 and off["teacher_share"] is None
+    assert not any("train/followers/teacher_share" in r for r in off["history"])
+    losses = [[r.get("loss/followers/value") for r in c["history"]] for c in (mix, off)]
+    assert losses[0] != losses[1]
+    proc = run(
+        *common,
+        f"output_dir={tmp_path / 'x'}",
+        "exploration.teacher_share_init=0.5",
+        "loss.teacher_weight=0",
+        check=False,
+    )
+    assert proc.returncode != 0
+    assert "exploration.teacher_share_init > 0 needs loss.teacher_weight > 0" in proc.stderr
+    proc = run(
+        *common,
+        f"output_dir={tmp_path / 'y'}",
+        "exploration.teacher_share_init=0.5",
+        f"checkpoint.resume={tmp_path / 'off' / 'checkpoint.pt'}",
+        "collector.total_frames=240",
+        check=False,
+    )
+    assert proc.returncode != 0
+    assert "was trained without exploration.teacher_share_init" in proc.stderr

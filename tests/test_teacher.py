@@ -3,11 +3,12 @@
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import check_env_specs
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from formation import LEFT, RIGHT, Follower, Formation, FormationEnv
 from formation.controllers import ClassicalController
-from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels
+from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels, TeacherActionMix
 
 
 def _env(num_envs: int = 6, **config):
@@ -50,3 +51,54 @@ def test_an_env_with_mix_formations_is_refused():
     base = FormationEnv("paper-3", num_envs=2, seed=0, mix=[chain])
     with pytest.raises(ValueError, match="mix formations"):
         ClassicalFollowerLabels(base)
+
+
+def _actions(batch: int = 400, followers: int = 2) -> TensorDict:
+    gen = torch.Generator().manual_seed(1)
+    return TensorDict(
+        {
+            ("followers", "action"): torch.rand(batch, followers, 2, generator=gen) * 2 - 1,
+            TEACHER_KEY: torch.rand(batch, followers, 2, generator=gen) * 2 - 1,
+        },
+        [batch],
+    )
+
+
+def test_teacher_mix_executes_the_teachers_action_for_its_share_of_followers():
+    """Under the collector's exploration type a share of the (env, follower) actions become
+    the teacher's, whole (both action dimensions), the rest stay the actor's; a deterministic
+    policy and a share of 0 pass the actor's action through, the latter without a draw."""
+    td = _actions()
+    actor, teacher = td["followers", "action"].clone(), td[TEACHER_KEY]
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = TeacherActionMix(0.3, 10)(td.clone())["followers", "action"]
+    is_teacher = (out == teacher).all(-1)
+    assert torch.equal(out[~is_teacher], actor[~is_teacher])
+    assert 0.25 < is_teacher.float().mean() < 0.35  # 800 draws of share 0.3
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(TeacherActionMix(1.0, 10)(td.clone())["followers", "action"], actor)
+    state = torch.get_rng_state()
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert torch.equal(TeacherActionMix(0.0, 10)(td.clone())["followers", "action"], actor)
+    assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_teacher_mix_share_falls_linearly_to_zero():
+    mix = TeacherActionMix(0.5, 4)
+    shares = []
+    for _ in range(6):
+        mix.step(1)
+        shares.append(float(mix.share))
+    assert shares == pytest.approx([0.375, 0.25, 0.125, 0.0, 0.0, 0.0])
+
+
+def test_teacher_mix_refuses_bad_arguments():
+    with pytest.raises(ValueError, match=r"share_init must lie in \[0, 1\]"):
+        TeacherActionMix(1.5, 10)
+    with pytest.raises(ValueError, match="annealing_num_steps must be >= 1"):
+        TeacherActionMix(0.5, 0)
+    td = _actions()
+    td.set(TEACHER_KEY, torch.zeros(400, 2, 1))
+    with set_exploration_type(ExplorationType.RANDOM), pytest.raises(ValueError, match="shape"):
+        TeacherActionMix(0.5, 10)(td)
