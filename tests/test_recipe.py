@@ -344,8 +344,7 @@ def test_teacher_share_executes_the_labels_while_it_lasts(tmp_path):
     run(*common, f"output_dir={tmp_path / 'mix'}", "exploration.teacher_share_init=1.0")
     run(*common, f"output_dir={tmp_path / 'off'}")
     mix, off = (
-        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
-        for name in ("mix", "off")
+        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True) for name in ("mix", "off")
     )
     # 5 iterations: int(0.5 * 5) = 2 steps from 1.0 to 0, one step after each iteration
     assert [r["train/followers/teacher_share"] for r in mix["history"]] == [0.5, 0, 0, 0, 0]

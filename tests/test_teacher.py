@@ -2,8 +2,8 @@
 
 import pytest
 import torch
-from torchrl.envs import TransformedEnv
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from formation import LEFT, RIGHT, Follower, Formation, FormationEnv
