@@ -45,9 +45,14 @@ class NetworkConfig:
     """Hidden layers."""
     activation: str = "relu"
     """One of tanh, relu, elu."""
+    critic_layer_norm: bool = False
+    """A LayerNorm after each hidden layer of the critics (before the activation); the
+    actors never have one, so a policy loads the same either way."""
 
 
-def _mlp(n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device) -> MultiAgentMLP:
+def _mlp(
+    n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device, layer_norm: bool = False
+) -> MultiAgentMLP:
     if net.activation not in _ACTIVATIONS:
         raise ValueError(
             f"network activation must be one of {sorted(_ACTIVATIONS)}, got {net.activation!r}"
@@ -62,6 +67,11 @@ def _mlp(n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device) -> Mu
         num_cells=net.num_cells,
         activation_class=_ACTIVATIONS[net.activation],
         device=device,
+        **(
+            {"norm_class": torch.nn.LayerNorm, "norm_kwargs": {"normalized_shape": net.num_cells}}
+            if layer_norm
+            else {}
+        ),
     )
 
 
@@ -93,7 +103,7 @@ def make_critic(env, group: str, net: NetworkConfig | None = None) -> ValueOpera
     net = net or NetworkConfig()
     n_obs, n_act, n_agents = _sizes(env, group)
     return ValueOperator(
-        _mlp(n_obs + n_act, 1, n_agents, net, env.device),
+        _mlp(n_obs + n_act, 1, n_agents, net, env.device, layer_norm=net.critic_layer_norm),
         in_keys=[(group, "observation"), (group, "action")],
         out_keys=[(group, "state_action_value")],
     )

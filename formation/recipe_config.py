@@ -67,6 +67,7 @@ class NetworkSection:
     num_cells: int = MISSING
     depth: int = MISSING
     activation: str = MISSING
+    critic_layer_norm: bool = MISSING
 
 
 @dataclass

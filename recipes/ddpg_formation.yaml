@@ -64,6 +64,7 @@ network:
   num_cells: 256             # hidden units per layer, actors and critics
   depth: 2                   # hidden layers
   activation: relu           # tanh | relu | elu
+  critic_layer_norm: false   # a LayerNorm after each hidden layer of both critics (the actors never)
 
 exploration:
   sigma_init: 0.5            # Gaussian action noise at the start (actions in [-1, 1])

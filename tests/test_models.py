@@ -1,4 +1,4 @@
-"""formation.models: weight averaging of actor snapshots and its window."""
+"""formation.models: the networks, weight averaging of actor snapshots and its window."""
 
 import pytest
 import torch
@@ -6,9 +6,11 @@ import torch
 from formation import Formation, FormationEnv
 from formation.models import (
     GROUPS,
+    NetworkConfig,
     average_weights,
     averaging_window_start,
     load_policy,
+    make_critic,
     make_policy,
 )
 
@@ -58,3 +60,19 @@ def test_averaging_window_is_a_share_of_the_planned_frames():
     # a run stopped before the window (a time budget): the latest snapshot alone
     assert averaging_window_start(320_000, 1_088_000, 0.65) == 320_000
     assert averaging_window_start(320_000, 1_088_000, 1.0) == 0
+
+
+def test_critic_layer_norm_normalises_each_hidden_layer_of_the_critic_only():
+    """network.critic_layer_norm: a LayerNorm after each hidden layer of the critic, whose
+    output keeps its shape; the actor is built as without it (same parameter names)."""
+    env = FormationEnv("paper-3", num_envs=3, seed=0)
+    net = NetworkConfig(num_cells=32, critic_layer_norm=True)
+    critic = make_critic(env, "followers", net)
+    norms = [m for m in critic.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert [m.normalized_shape for m in norms] == [(32,), (32,)]
+    plain = make_critic(env, "followers", NetworkConfig(num_cells=32))
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.modules())
+    td = make_policy(env, net)(env.reset())
+    assert critic(td)["followers", "state_action_value"].shape == (3, 2, 1)
+    names = [set(a.state_dict()) for a in (make_policy(env, net), make_policy(env))]
+    assert names[0] == names[1]
