@@ -43,6 +43,7 @@ class OptimSection:
     critic_lr: float = MISSING
     updates_per_batch: int = MISSING
     leader_updates_per_batch: int | None = MISSING
+    actor_update_interval: int = MISSING
     max_grad_norm: float = MISSING
     weight_decay: float = MISSING
     fused: bool = MISSING

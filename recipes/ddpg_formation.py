@@ -75,6 +75,7 @@ def check_config(cfg: DictConfig) -> None:
             "eval.snapshot_interval_frames must be >= 0 or null, "
             f"got {cfg.eval.snapshot_interval_frames}"
         )
+    positive["optim.actor_update_interval"] = cfg.optim.actor_update_interval
     if cfg.optim.leader_updates_per_batch is not None:
         positive["optim.leader_updates_per_batch"] = cfg.optim.leader_updates_per_batch
     for key, value in positive.items():
@@ -224,11 +225,17 @@ def make_optimizers(cfg: DictConfig, loss) -> dict:
     }
 
 
-def gradient_step(cfg: DictConfig, loss, optims: dict, sample):
+def gradient_step(cfg: DictConfig, loss, optims: dict, sample, actor: bool = True):
     """One gradient step of each of ``optims`` on its term of ``loss(sample)`` (clipped at
-    ``optim.max_grad_norm``); returns the loss's output. The soft target update is the
-    caller's."""
-    values = loss(sample)
+    ``optim.max_grad_norm``); returns the loss's output. ``actor=False``: the critic's step
+    alone, on ``loss.loss_value(sample)`` (``optim.actor_update_interval``). The soft target
+    update is the caller's."""
+    if actor:
+        values = loss(sample)
+    else:
+        value, metadata = loss.loss_value(sample)
+        values = {"loss_value": value, **metadata}
+        optims = {"loss_value": optims["loss_value"]}
     for name, opt in optims.items():
         values[name].backward()
         if cfg.optim.max_grad_norm > 0:
@@ -346,6 +353,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
 
     # Resume: networks, targets, optimisers, noise, counters and RNG states.
     frames, iteration, history, evals, train_time = 0, 0, [], [], 0.0
+    steps = {g: 0 for g in GROUPS}  # gradient steps per group (optim.actor_update_interval)
     # eval.average_fraction > 0: {"frames", "actors"} of the snapshots in the last share of
     # collector.total_frames (the latest alone before that, averaging_window_start), and their
     # mean, the policy every checkpoint deploys (None: current weights)
@@ -367,6 +375,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 )
             mix.share.copy_(ckpt["teacher_share"])
         frames, iteration = ckpt["counters"]["frames"], ckpt["counters"]["iteration"]
+        steps = dict(ckpt["counters"].get("steps", steps))
         train_time = ckpt["counters"]["train_time_s"]
         history, evals = ckpt["history"], ckpt["evals"]
         if cfg.eval.average_fraction > 0 and ckpt.get("snapshots"):
@@ -395,7 +404,12 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 },
                 "sigma": {g: noise[g].sigma.detach().clone() for g in GROUPS},
                 "teacher_share": None if mix is None else mix.share.detach().clone(),
-                "counters": {"frames": frames, "iteration": iteration, "train_time_s": train_time},
+                "counters": {
+                    "frames": frames,
+                    "iteration": iteration,
+                    "train_time_s": train_time,
+                    "steps": steps,
+                },
                 "history": history,
                 "evals": evals,
                 "rng": {"torch": torch.get_rng_state(), "env": base_env._gen.get_state()},
@@ -469,14 +483,19 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 if frames < cfg.collector.init_random_frames:
                     continue
                 for _ in range(updates_per_batch(cfg, g)):
-                    values = gradient_step(cfg, losses[g], optims[g], buffers[g].sample())
+                    steps[g] += 1  # this group's gradient steps, the actor's every interval-th
+                    actor_step = steps[g] % cfg.optim.actor_update_interval == 0
+                    values = gradient_step(
+                        cfg, losses[g], optims[g], buffers[g].sample(), actor=actor_step
+                    )
                     updaters[g].step()
                     n_updates += 1
-                row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
+                    if actor_step:
+                        row[f"loss/{g}/actor"] = float(values["loss_actor"].detach())
+                        row[f"loss/{g}/preactivation"] = float(values["loss_preactivation"])
+                        if "loss_teacher" in values:
+                            row[f"loss/{g}/teacher"] = float(values["loss_teacher"])
                 row[f"loss/{g}/value"] = float(values["loss_value"].detach())
-                row[f"loss/{g}/preactivation"] = float(values["loss_preactivation"])
-                if "loss_teacher" in values:
-                    row[f"loss/{g}/teacher"] = float(values["loss_teacher"])
                 noise[g].step(1)
                 row[f"train/{g}/sigma"] = float(noise[g].sigma)
                 if mix is not None and g == "followers":

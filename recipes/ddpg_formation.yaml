@@ -48,6 +48,7 @@ optim:
   critic_lr: 0.002           # [paper]
   updates_per_batch: 16      # gradient steps per group per iteration
   leader_updates_per_batch: null  # the leader's own count (null: updates_per_batch)
+  actor_update_interval: 1   # each group's actor steps at every this-th of its critic's gradient steps (TD3's delay: 2)
   max_grad_norm: 1.0         # gradient clipping (0: off)
   weight_decay: 0.0          # Adam weight decay
   fused: true                # Adam's fused kernel and a foreach gradient norm: the same update in fewer ops (false: one op per tensor)

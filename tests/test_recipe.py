@@ -200,6 +200,7 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("loss.preactivation_weight.folowers=0.1", "Key 'folowers' not in 'GroupWeights'"),
         ("loss.teacher_weight=-1", "loss.teacher_weight must be >= 0"),
         ("optim.leader_updates_per_batch=0", "optim.leader_updates_per_batch must be > 0"),
+        ("optim.actor_update_interval=0", "optim.actor_update_interval must be > 0"),
         ("eval.snapshot_interval_frames=-1", "eval.snapshot_interval_frames must be >= 0"),
         ("exploration.teacher_share_init=1.5", "exploration.teacher_share_init must lie in [0, 1]"),
         (
@@ -371,3 +372,24 @@ def test_teacher_share_executes_the_labels_while_it_lasts(tmp_path):
     )
     assert proc.returncode != 0
     assert "was trained without exploration.teacher_share_init" in proc.stderr
+
+
+def test_actor_update_interval_steps_the_actors_at_every_other_critic_step(tmp_path):
+    """optim.actor_update_interval=2: each group's critic takes every gradient step, its actor
+    every second (Adam's step counts), and the run trains otherwise than with 1."""
+    run(*SHORT, f"output_dir={tmp_path / 'two'}", "optim.actor_update_interval=2")
+    run(*SHORT, f"output_dir={tmp_path / 'one'}")
+    two, one = (
+        torch.load(tmp_path / name / "checkpoint.pt", weights_only=True) for name in ("two", "one")
+    )
+    # 3 iterations of 2 gradient steps per group
+    assert two["counters"]["steps"] == one["counters"]["steps"] == {"leader": 6, "followers": 6}
+    for ckpt, actor_steps in ((two, 3), (one, 6)):
+        for g in ("leader", "followers"):
+            counts = {
+                name: {float(s["step"]) for s in opt["state"].values()}
+                for name, opt in ckpt["optimizers"][g].items()
+            }
+            assert counts == {"loss_actor": {actor_steps}, "loss_value": {6.0}}
+    losses = [[r.get("loss/leader/value") for r in c["history"]] for c in (two, one)]
+    assert losses[0] != losses[1]
