@@ -329,7 +329,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
     )
     explore = TensorDictSequential(
         *(
-            TensorDictSequential(actors[g], *([mix] if mix and g == "followers" else []), noise[g])
+            TensorDictSequential(
+                actors[g], *([mix] if mix is not None and g == "followers" else []), noise[g]
+            )
             for g in GROUPS
         )
     )

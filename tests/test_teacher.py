@@ -102,3 +102,34 @@ def test_teacher_mix_refuses_bad_arguments():
     td.set(TEACHER_KEY, torch.zeros(400, 2, 1))
     with set_exploration_type(ExplorationType.RANDOM), pytest.raises(ValueError, match="shape"):
         TeacherActionMix(0.5, 10)(td)
+
+
+def test_teacher_mix_in_a_rollout_drives_the_followers_by_the_labels():
+    """Between an actor and a noise of sigma 0, as the recipe places it, share 1: every
+    follower action of a rollout (torchrl's default exploration type, the collector's) is the
+    label of its state."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.modules import AdditiveGaussianModule
+
+    base, env = _env(num_envs=4)
+    zeros = TensorDictModule(
+        lambda obs: torch.zeros(*obs.shape[:-1], 2),
+        in_keys=[("followers", "observation")],
+        out_keys=[("followers", "action")],
+    )
+    noise = AdditiveGaussianModule(
+        spec=base.full_action_spec_unbatched["followers", "action"],
+        sigma_init=0.0,
+        sigma_end=0.0,
+        annealing_num_steps=1,
+        action_key=("followers", "action"),
+    )
+    still = TensorDictModule(
+        lambda obs: torch.zeros(*obs.shape[:-1], 1),
+        in_keys=[("leader", "observation")],
+        out_keys=[("leader", "action")],
+    )
+    policy = TensorDictSequential(still, zeros, TeacherActionMix(1.0, 10), noise)
+    rollout = env.rollout(3, policy, break_when_any_done=False)
+    assert torch.equal(rollout["followers", "action"], rollout[TEACHER_KEY])
+    assert rollout[TEACHER_KEY].abs().sum() > 0  # not the actor's zeros
