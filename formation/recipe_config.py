@@ -83,6 +83,7 @@ class ExplorationSection:
 @dataclass
 class TrainSection:
     time_budget_s: float = MISSING
+    budget_includes_report: bool = MISSING
 
 
 @dataclass

@@ -14,6 +14,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
 
 from formation.config import EnvConfig  # noqa: E402
 from formation.evaluate import evaluate, to_markdown  # noqa: E402
@@ -23,6 +24,7 @@ from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
 
 __all__ = [
     "write_report",
+    "classical_rows",
     "averaged_policy_sentence",
     "plot_learning_curves",
     "plot_success_curve",
@@ -143,12 +145,35 @@ def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
     return None
 
 
+def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
+    """The classical controller's results on each of ``cfg.eval.formations`` (in that order)
+    over ``cfg.eval.num_layouts`` bank layouts, in the physics ``env_config`` (a trained
+    checkpoint's ``"env_config"``; ``None``: SPEC.md's) with the leader's full steering range
+    (:meth:`~formation.config.EnvConfig.full_leader_steering`). They do not depend on any
+    training, so the recipe computes them first. The global torch RNG is left as it was."""
+    config = None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
+    with torch.random.fork_rng(devices=[]):
+        return [
+            evaluate(
+                "classical",
+                name,
+                config=config,
+                num_layouts=cfg.eval.num_layouts,
+                device=cfg.device,
+                formation_name=name,
+                policy_name="classical",
+            )
+            for name in cfg.eval.formations
+        ]
+
+
 def write_report(
     out: str | Path,
     checkpoint: str | Path,
     cfg,
     history: Sequence[Mapping],
     evals: Sequence[Mapping],
+    classical: Sequence[Mapping] | None = None,
 ) -> Path:
     """Evaluates the checkpoint (and the classical controller) and writes ``out/report.md``.
 
@@ -159,6 +184,9 @@ def write_report(
             compare_classical, render; ``device``).
         history: one mapping per training iteration (``frames`` and logged scalars).
         evals: the periodic evaluations ``{"frames", "time_s", "success"}``.
+        classical: the classical controller's rows, :func:`classical_rows` of the same config
+            and physics, when already computed (the recipe computes them before training, to
+            measure the report's cost); ``None``: computed here if ``eval.compare_classical``.
 
     Returns:
         The path of ``report.md``.
@@ -187,6 +215,16 @@ def write_report(
             f"frames/s, {timing['updates_per_s']:.1f} gradient updates/s (all groups).",
             "",
         ]
+        budget = timing.get("budget")
+        if budget and budget["budget_s"] and budget["include_report"]:
+            lines += [
+                f"Budget: {budget['budget_s']:.0f} s for the whole run, this report included "
+                f"(`train.time_budget_s`): the classical rows, computed before training, took "
+                f"{budget['report_reserve_measured_s']:.0f} s, and training stopped so as to "
+                f"keep {budget['report_reserve_s']:.0f} s for the rest of the report (the "
+                f"machine {budget['slowdown']:.2f} times as slow as at the start of training).",
+                "",
+            ]
     if history:
         plot_learning_curves(history, out / "learning_curves.png")
         lines += ["## Learning curves", "", "![learning curves](learning_curves.png)", ""]
@@ -209,25 +247,23 @@ def write_report(
             "",
         ]
 
-    policies = {"ddpg": str(checkpoint)}
-    if cfg.eval.compare_classical:
-        policies["classical"] = "classical"
-    classical_config = (
-        None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
-    )
-    results = [
-        evaluate(
-            spec,
-            name,
-            config=classical_config if label == "classical" else env_config,
-            num_layouts=cfg.eval.num_layouts,
-            device=cfg.device,
-            formation_name=name,
-            policy_name=label,
+    if cfg.eval.compare_classical and classical is None:
+        classical = classical_rows(cfg, env_config)
+    results = []
+    for i, name in enumerate(cfg.eval.formations):
+        results.append(
+            evaluate(
+                str(checkpoint),
+                name,
+                config=env_config,
+                num_layouts=cfg.eval.num_layouts,
+                device=cfg.device,
+                formation_name=name,
+                policy_name="ddpg",
+            )
         )
-        for name in cfg.eval.formations
-        for label, spec in policies.items()
-    ]
+        if cfg.eval.compare_classical:
+            results.append(classical[i])
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
     (out / "results.md").write_text(table)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from pathlib import Path
 
 import hydra
@@ -32,6 +33,7 @@ from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers import get_logger
 
 from formation import EnvConfig, Event, FormationEnv
+from formation.budget import RunBudget
 from formation.checkpoint import save_atomic
 from formation.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import (
@@ -81,6 +83,10 @@ def check_config(cfg: DictConfig) -> None:
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
+    if cfg.train.time_budget_s < 0:
+        raise ValueError(
+            f"train.time_budget_s must be >= 0 (0: no limit), got {cfg.train.time_budget_s}"
+        )
     if not 0.0 <= cfg.eval.average_fraction <= 1.0:
         raise ValueError(
             f"eval.average_fraction must lie in [0, 1], got {cfg.eval.average_fraction}"
@@ -289,6 +295,7 @@ def validate(actors: dict, env_config: EnvConfig, cfg: DictConfig) -> dict:
 # ----------------------------------------------------------------------------- the recipe
 @hydra.main(version_base="1.3", config_path=".", config_name="ddpg_formation")
 def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
+    started = time.perf_counter()
     check_config(cfg)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -420,6 +427,28 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         )
 
     remaining = cfg.collector.total_frames - frames
+    # The classical controller's rows of the report depend on no training: computed first, their
+    # time is what the budget keeps for the rest of the report (the DDPG rows and the renders).
+    from formation.report import classical_rows, write_report
+
+    budget = RunBudget(
+        cfg.train.time_budget_s,
+        spent_s=train_time,
+        include_report=cfg.train.budget_includes_report,
+        started=started,  # the run's clock starts with the recipe, its setup included
+    )
+    classical = None
+    if cfg.eval.compare_classical:
+        t0 = time.perf_counter()
+        classical = classical_rows(cfg, base_env.config.to_dict())
+        budget.reserve(time.perf_counter() - t0)
+    elif cfg.train.time_budget_s and cfg.train.budget_includes_report and remaining > 0:
+        warnings.warn(
+            "train.budget_includes_report needs eval.compare_classical=true (the classical "
+            "rows' time is the report's measured cost): train.time_budget_s bounds this run "
+            "without a reserve for the report",
+            stacklevel=1,
+        )
     logger = make_logger(cfg, out)
     progress = None
     if cfg.logger.progress_bar and remaining > 0:
@@ -460,6 +489,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         )
         start = time.perf_counter() - train_time
         t_updates, n_updates = 0.0, 0  # this process's gradient steps (a resume's excluded)
+        t_validation = 0.0  # the last validation's seconds
+        mark = time.perf_counter()  # an iteration's usual work (collection, updates) since here
         for batch in collector:
             iteration += 1
             frames += batch.numel()
@@ -505,6 +536,8 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                     row["train/followers/teacher_share"] = float(mix.share)
             t_updates += time.perf_counter() - t0
             collector.update_policy_weights_()
+            if frames >= cfg.collector.init_random_frames:  # an iteration with gradient steps
+                budget.iteration(time.perf_counter() - mark)
             train_time = time.perf_counter() - start
             row["time_s"] = train_time
 
@@ -525,7 +558,9 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
                 averaged = average_weights([s["actors"] for s in snapshots])
             if next_eval is not None and frames >= next_eval:
                 next_eval += cfg.eval.interval_frames
+                t0 = time.perf_counter()
                 result = validate(deployed(), base_env.config, cfg)
+                t_validation = time.perf_counter() - t0
                 evals.append({"frames": frames, "time_s": train_time, **result})
                 row["eval/success"] = result["success"]
                 row["eval/settled_error"] = result["settled_error"]
@@ -548,8 +583,12 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
             if next_ckpt is not None and frames >= next_ckpt:
                 next_ckpt += cfg.checkpoint.interval_frames
                 checkpoint(out / "checkpoint.pt")
-            if cfg.train.time_budget_s and train_time >= cfg.train.time_budget_s:
+            validates_next = next_eval is not None and (
+                frames + cfg.collector.frames_per_batch >= next_eval
+            )
+            if budget.exhausted(train_time, t_validation if validates_next else 0.0):
                 break
+            mark = time.perf_counter()
         collector.shutdown()
         if progress is not None:
             progress.close()
@@ -558,6 +597,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
             "frames_per_s": frames / max(train_time, 1e-9),
             "updates_per_s": n_updates / max(t_updates, 1e-9),
             "gradient_updates": n_updates,
+            "budget": budget.summary(),
         }
         (out / "timing.json").write_text(json.dumps(timing, indent=2))
     ckpt_path = checkpoint(out / "checkpoint.pt")
@@ -565,9 +605,13 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         ckpt_path = out / "best.pt"
 
     # Report: the chosen policy and the classical controller on the evaluation bank.
-    from formation.report import write_report
-
-    report = write_report(out, ckpt_path, cfg, history, evals)
+    t0 = time.perf_counter()
+    report = write_report(out, ckpt_path, cfg, history, evals, classical=classical)
+    if remaining > 0:
+        timing["report_s"] = time.perf_counter() - t0  # the DDPG rows, the renders, the plots
+        timing["run_s"] = budget.elapsed_s()
+        (out / "timing.json").write_text(json.dumps(timing, indent=2))
+        print(f"run: {timing['run_s']:.0f} s ({timing['train_time_s']:.0f} s of training)")
     print(f"report: {report}")
 
 

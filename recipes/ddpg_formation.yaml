@@ -75,7 +75,8 @@ exploration:
   teacher_share_fraction: 0.2  # ... falling linearly to 0 over this share of the iterations
 
 train:
-  time_budget_s: 690.0       # stop collecting after this many seconds (0: no limit): keeps the default run under 15 min
+  time_budget_s: 870.0       # wall-clock seconds of the whole run (0: no limit): keeps the default run under 15 min on a slow machine too ...
+  budget_includes_report: true  # ... the report included: training stops early enough for it, by the classical rows' time measured first (false: the budget bounds training alone)
 
 eval:
   interval_frames: 64000     # validate the deterministic policy every this many env steps (0: never)

@@ -202,6 +202,8 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("optim.leader_updates_per_batch=0", "optim.leader_updates_per_batch must be > 0"),
         ("optim.actor_update_interval=0", "optim.actor_update_interval must be > 0"),
         ("eval.snapshot_interval_frames=-1", "eval.snapshot_interval_frames must be >= 0"),
+        ("train.time_budget_s=-5", "train.time_budget_s must be >= 0"),
+        ("train.budget_includes_report=maybe", "budget_includes_report"),
         ("exploration.teacher_share_init=1.5", "exploration.teacher_share_init must lie in [0, 1]"),
         (
             "exploration.teacher_share_fraction=0",
@@ -393,3 +395,40 @@ def test_actor_update_interval_steps_the_actors_at_every_other_critic_step(tmp_p
             assert counts == {"loss_actor": {actor_steps}, "loss_value": {6.0}}
     losses = [[r.get("loss/leader/value") for r in c["history"]] for c in (two, one)]
     assert losses[0] != losses[1]
+
+
+def test_time_budget_keeps_the_classical_rows_time_for_the_report(tmp_path):
+    out = tmp_path / "run"
+    proc = run(
+        *TINY,
+        f"output_dir={out}",
+        "collector.total_frames=100000",
+        "train.time_budget_s=0.001",  # exhausted after the first iteration
+        "eval.interval_frames=0",
+        "eval.render=false",
+        "logger.backend=none",
+    )
+    timing = json.loads((out / "timing.json").read_text())
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["counters"]["frames"] == 40  # one iteration, then the budget stops it
+    budget = timing["budget"]
+    assert budget["include_report"] and budget["budget_s"] == 0.001
+    assert budget["report_reserve_measured_s"] > 0  # the classical rows, timed before training
+    assert timing["run_s"] >= timing["train_time_s"] + timing["report_s"]
+    assert "run: " in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert [r["policy"] for r in results] == ["ddpg", "classical"]
+    assert "Budget: 0 s for the whole run" in (out / "report.md").read_text()
+
+
+def test_time_budget_without_classical_rows_warns_that_it_keeps_no_reserve(tmp_path):
+    out = tmp_path / "run"
+    proc = run(
+        *SHORT,
+        f"output_dir={out}",
+        "train.time_budget_s=600",
+        "eval.compare_classical=false",
+    )
+    assert "train.budget_includes_report needs eval.compare_classical=true" in proc.stderr
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["budget"]["report_reserve_measured_s"] == 0.0

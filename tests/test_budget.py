@@ -1,0 +1,93 @@
+"""formation.budget.RunBudget, on a fake clock."""
+
+import pytest
+
+from formation.budget import RunBudget
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_no_budget_never_stops():
+    clock = Clock()
+    budget = RunBudget(0.0, clock=clock)
+    budget.reserve(1e6)
+    clock.now += 1e9
+    assert not budget.exhausted(training_s=1e9)
+
+
+def test_training_only_budget_stops_at_the_training_time():
+    budget = RunBudget(50.0, include_report=False, clock=Clock())
+    budget.reserve(40.0)  # ignored: the report is outside this budget
+    assert not budget.exhausted(training_s=49.9)
+    assert budget.exhausted(training_s=50.0)
+
+
+def test_the_report_reserve_and_the_next_iteration_are_kept():
+    clock = Clock()
+    budget = RunBudget(100.0, clock=clock)
+    clock.now += 10.0  # setup
+    budget.reserve(20.0)  # the classical rows took 20 s
+    for _ in range(3):
+        clock.now += 2.0
+        budget.iteration(2.0)
+    # 16 s so far + 2 s of a next iteration + 20 s of report = 38 s: go on
+    assert budget.elapsed_s() == pytest.approx(16.0)
+    assert not budget.exhausted(training_s=6.0)
+    clock.now += 61.0  # 77 s so far: 77 + 2 + 20 = 99 <= 100
+    assert not budget.exhausted(training_s=67.0)
+    assert budget.exhausted(training_s=67.0, next_extra_s=1.5)  # a validation next: 100.5
+    clock.now += 1.5
+    assert budget.exhausted(training_s=68.5)
+
+
+def test_a_slower_machine_keeps_a_larger_reserve():
+    clock = Clock()
+    budget = RunBudget(1000.0, window=3, clock=clock)
+    budget.reserve(10.0)
+    for seconds in (1.0, 1.0, 1.0, 3.0, 3.0, 3.0):
+        budget.iteration(seconds)
+    assert budget.slowdown() == pytest.approx(3.0)
+    assert budget.report_reserve_s() == pytest.approx(30.0)
+    for seconds in (0.5, 0.5, 0.5):  # faster than at the start: the reserve as measured
+        budget.iteration(seconds)
+    assert budget.slowdown() == 1.0
+    assert budget.report_reserve_s() == pytest.approx(10.0)
+
+
+def test_a_resumed_run_counts_its_earlier_time():
+    clock = Clock()
+    budget = RunBudget(100.0, spent_s=90.0, clock=clock, started=clock.now - 5.0)
+    assert budget.elapsed_s() == pytest.approx(95.0)
+    budget.reserve(6.0)
+    assert budget.exhausted(training_s=90.0)
+    assert budget.summary() == {
+        "budget_s": 100.0,
+        "include_report": True,
+        "report_reserve_measured_s": 6.0,
+        "slowdown": 1.0,
+        "report_reserve_s": 6.0,
+    }
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"budget_s": -1.0}, "budget_s must be >= 0"),
+        ({"budget_s": 1.0, "spent_s": -1.0}, "spent_s must be >= 0"),
+        ({"budget_s": 1.0, "window": 0}, "window must be >= 1"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RunBudget(**kwargs)
+
+
+def test_a_negative_reserve_is_refused():
+    with pytest.raises(ValueError, match="a reserve must be >= 0"):
+        RunBudget(10.0).reserve(-1.0)
