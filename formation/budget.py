@@ -42,7 +42,7 @@ class RunBudget:
         budget_s: float,
         spent_s: float = 0.0,
         include_report: bool = True,
-        window: int = 5,
+        window: int = 20,
         clock: Callable[[], float] = time.perf_counter,
         started: float | None = None,
     ) -> None:

@@ -60,6 +60,17 @@ def test_a_slower_machine_keeps_a_larger_reserve():
     assert budget.report_reserve_s() == pytest.approx(10.0)
 
 
+def test_a_few_slow_iterations_do_not_inflate_the_reserve():
+    budget = RunBudget(1000.0, clock=Clock())  # the default window: 20 iterations
+    budget.reserve(10.0)
+    for seconds in [3.0] * 30 + [20.0] * 3:  # a transient, as two runs sharing 2 cores showed
+        budget.iteration(seconds)
+    assert budget.slowdown() == 1.0
+    for seconds in [9.0] * 11:  # a lasting slowdown: most of the window
+        budget.iteration(seconds)
+    assert budget.slowdown() == pytest.approx(3.0)
+
+
 def test_a_resumed_run_counts_its_earlier_time():
     clock = Clock()
     budget = RunBudget(100.0, spent_s=90.0, clock=clock, started=clock.now - 5.0)
