@@ -153,18 +153,24 @@ def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
     training, so the recipe computes them first. The global torch RNG is left as it was."""
     config = None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
     with torch.random.fork_rng(devices=[]):
-        return [
-            evaluate(
-                "classical",
-                name,
-                config=config,
-                num_layouts=cfg.eval.num_layouts,
-                device=cfg.device,
-                formation_name=name,
-                policy_name="classical",
-            )
-            for name in cfg.eval.formations
-        ]
+        return _bank_rows(cfg, "classical", "classical", config)
+
+
+def _bank_rows(cfg, policy, label: str, config) -> list[dict]:
+    """``policy`` (an :func:`~formation.evaluate.evaluate` spec) on each of
+    ``cfg.eval.formations`` over ``cfg.eval.num_layouts`` bank layouts, labelled ``label``."""
+    return [
+        evaluate(
+            policy,
+            name,
+            config=config,
+            num_layouts=cfg.eval.num_layouts,
+            device=cfg.device,
+            formation_name=name,
+            policy_name=label,
+        )
+        for name in cfg.eval.formations
+    ]
 
 
 def write_report(
@@ -250,20 +256,8 @@ def write_report(
     if cfg.eval.compare_classical and classical is None:
         classical = classical_rows(cfg, env_config)
     results = []
-    for i, name in enumerate(cfg.eval.formations):
-        results.append(
-            evaluate(
-                str(checkpoint),
-                name,
-                config=env_config,
-                num_layouts=cfg.eval.num_layouts,
-                device=cfg.device,
-                formation_name=name,
-                policy_name="ddpg",
-            )
-        )
-        if cfg.eval.compare_classical:
-            results.append(classical[i])
+    for i, row in enumerate(_bank_rows(cfg, str(checkpoint), "ddpg", env_config)):
+        results += [row, classical[i]] if cfg.eval.compare_classical else [row]
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
     (out / "results.md").write_text(table)
