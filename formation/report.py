@@ -179,7 +179,7 @@ def write_report(
     cfg,
     history: Sequence[Mapping],
     evals: Sequence[Mapping],
-    classical: Sequence[Mapping] | None = None,
+    classical: Sequence[Mapping] = (),
 ) -> Path:
     """Evaluates the checkpoint (and the classical controller) and writes ``out/report.md``.
 
@@ -190,9 +190,10 @@ def write_report(
             compare_classical, render; ``device``).
         history: one mapping per training iteration (``frames`` and logged scalars).
         evals: the periodic evaluations ``{"frames", "time_s", "success"}``.
-        classical: the classical controller's rows, :func:`classical_rows` of the same config
-            and physics, when already computed (the recipe computes them before training, to
-            measure the report's cost); ``None``: computed here if ``eval.compare_classical``.
+        classical: the classical controller's rows to set beside the DDPG rows,
+            :func:`classical_rows` of the same config and physics (one per
+            ``eval.formations``; the recipe computes them before training, to measure the
+            report's cost), or none.
 
     Returns:
         The path of ``report.md``.
@@ -253,11 +254,13 @@ def write_report(
             "",
         ]
 
-    if cfg.eval.compare_classical and classical is None:
-        classical = classical_rows(cfg, env_config)
+    if classical and len(classical) != len(cfg.eval.formations):
+        raise ValueError(
+            f"{len(classical)} classical rows for {len(cfg.eval.formations)} eval.formations"
+        )
     results = []
     for i, row in enumerate(_bank_rows(cfg, str(checkpoint), "ddpg", env_config)):
-        results += [row, classical[i]] if cfg.eval.compare_classical else [row]
+        results += [row, classical[i]] if classical else [row]
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
     (out / "results.md").write_text(table)

@@ -437,7 +437,7 @@ def main(cfg: DictConfig) -> None:  # noqa: C901 - a recipe reads top to bottom
         include_report=cfg.train.budget_includes_report,
         started=started,  # the run's clock starts with the recipe, its setup included
     )
-    classical = None
+    classical = []
     if cfg.eval.compare_classical:
         t0 = time.perf_counter()
         classical = classical_rows(cfg, base_env.config.to_dict())
