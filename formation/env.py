@@ -166,6 +166,18 @@ class FormationEnv(EnvBase):
         self.set_seed(0 if seed is None else seed)
 
     # ------------------------------------------------------------------ setup
+    @property
+    def turn_range(self) -> torch.Tensor:
+        """``(B, n)`` every vehicle's largest turn rate in the current episodes, rad/s (the
+        leader's may shrink with its formation's radius)."""
+        return self._turn_range
+
+    @property
+    def leader_blind_discs(self) -> torch.Tensor | None:
+        """``(1, n, M)`` bool: the discs of ``obstacles`` each vehicle neither senses nor hits
+        (the follower-only discs, for the leader), or ``None`` where every vehicle senses all."""
+        return self._leader_blind
+
     def _setup_mix(self, mix, share: float, obstacles) -> None:
         """``_trees``: the formation, then the ``mix`` formations; their parents, slot
         distances (m) and bearings (rad) stacked ``(T, N)``."""
@@ -607,21 +619,10 @@ class FormationEnv(EnvBase):
         a_f = tensordict.get(("followers", "action"))
         if self.validate_actions:
             self._check_actions(a_l, a_f)
-        # Scale [-1, 1] actions to physical controls for all vehicles at once: (B, n).
-        frac = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)
-        accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1].clamp(-1.0, 1.0)), dim=-1)
-        if cfg.leader_turn_range_clips or cfg.follower_parent_turn_speed > 0:
-            omega = torch.minimum(
-                torch.maximum(frac * self._action_scale, -self._turn_range), self._turn_range
-            )
-        else:
-            omega = frac * self._turn_range
-        if cfg.leader_slot_accel > 0:
-            last, step = self.turn_rate[:, :1], self._leader_turn_step
-            leader = torch.minimum(torch.maximum(omega[:, :1], last - step), last + step)
-            omega = torch.cat((leader, omega[:, 1:]), dim=-1)
-        accel = accel * cfg.follower_max_accel
-
+        omega, accel = self.action_controls(
+            torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1),
+            torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1]), dim=-1),
+        )
         old_pos = self.position
         pos, heading, speed = unicycle_step(
             old_pos, self.heading, self.speed, omega, accel, cfg.dt, self.v_min, self.v_max
@@ -674,6 +675,38 @@ class FormationEnv(EnvBase):
             follower_turn_change,
         )
         return self._observe(vehicle_event, root_event, terms, slot_state, obstacle_block, pairwise)
+
+    def action_controls(
+        self, turn: torch.Tensor, accel: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The physical controls that actions would give at this step of every env.
+
+        Args:
+            turn: ``(B, n, *k)`` every vehicle's turn action (the leader first), clamped to
+                [-1, 1]; ``*k``: any trailing dims, e.g. candidate actions.
+            accel: ``(B, n, *k)`` acceleration actions, clamped to [-1, 1]; the leader's is
+                ignored (its speed is constant).
+
+        Returns:
+            ``(omega, accel)``: ``(B, n, *k)`` turn rates (rad/s), within each vehicle's turn
+            range of this episode, and accelerations (m/s^2; 0 for the leader).
+        """
+        cfg = self.config
+        tail = (1,) * (turn.ndim - 2)
+        turn_range = self._turn_range.view(*self._turn_range.shape, *tail)
+        frac = turn.clamp(-1.0, 1.0)
+        if cfg.leader_turn_range_clips or cfg.follower_parent_turn_speed > 0:
+            scale = self._action_scale.view(*self._action_scale.shape, *tail)
+            omega = torch.minimum(torch.maximum(frac * scale, -turn_range), turn_range)
+        else:
+            omega = frac * turn_range
+        if cfg.leader_slot_accel > 0:
+            last = self.turn_rate[:, :1].view(-1, 1, *tail)
+            step = self._leader_turn_step.view(-1, 1, *tail)
+            leader = torch.minimum(torch.maximum(omega[:, :1], last - step), last + step)
+            omega = torch.cat((leader, omega[:, 1:]), dim=1)
+        accel = torch.cat((torch.zeros_like(accel[:, :1]), accel[:, 1:].clamp(-1.0, 1.0)), dim=1)
+        return omega, accel * cfg.follower_max_accel
 
     # ------------------------------------------------------------------ pieces of a step
     def _obstacle_offsets(self, pos: torch.Tensor, obstacles: torch.Tensor) -> ObstacleOffsets:

@@ -8,6 +8,8 @@ runs over time steps), and returns every metric of SPEC.md §9 as a JSON-seriali
 Command line::
 
     python -m formation.evaluate --policy classical --formation paper-9
+    python -m formation.evaluate --checkpoint outputs/run/checkpoint.pt --formation recursive-27 \\
+        --shield
     python -m formation.evaluate --checkpoint outputs/run/checkpoint.pt \\
         --formation paper-3 paper-9 --out results.json --markdown results.md \\
         --render plots/ --layout 3
@@ -201,6 +203,8 @@ def _run_episodes(policy, env: FormationEnv) -> dict[str, torch.Tensor]:
         if bool(finished.all()):
             break
         td = nxt
+        # a finished env keeps stepping: mark it done for the policy (a shield skips it)
+        td.set("done", finished.view_as(td["done"]))
     steps = len(rec["slot_error"])
     out = {k: torch.stack(v) for k, v in rec.items()}
     for g in GROUPS:
@@ -256,6 +260,7 @@ def evaluate(
     formation_name: str | None = None,
     policy_name: str | None = None,
     leader_policy=None,
+    shield: bool | Mapping | None = None,
 ) -> dict:
     """Runs ``policy`` for one episode on each bank layout and measures SPEC.md §9.
 
@@ -281,6 +286,10 @@ def evaluate(
         leader_policy: if given (a policy or a :func:`resolve_policy` spec), it drives the leader
             and ``policy`` only the followers (:class:`LeaderSwap`); the env config still comes
             from ``config`` or ``policy``'s checkpoint.
+        shield: ``True`` or a mapping of :class:`~formation.shield.SafetyShield` arguments
+            (``horizon_steps``, ``margin``, ``turn_candidates``, ``groups``): the policy's
+            actions pass that safety shield (the label gains ``+ shield``); ``None``/``False``:
+            the policy alone.
 
     Returns:
         A JSON-serialisable dict: ``formation``, ``policy``, ``num_vehicles``, ``num_followers``,
@@ -309,6 +318,12 @@ def evaluate(
     if leader_policy is not None:
         module = LeaderSwap(resolve_policy(leader_policy, env), module)
         label = policy_name or f"{label} (leader: {_policy_label(leader_policy)})"
+    if shield is not None and shield is not False:
+        from formation.shield import SafetyShield
+
+        options = dict(shield) if isinstance(shield, Mapping) else {}
+        module = SafetyShield(module, env, **options)
+        label = policy_name or f"{label} + shield"
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rec = _run_episodes(module, env)
     metrics = _metrics(rec, env, settle_time, int(bank_offset))
@@ -514,6 +529,15 @@ def _parser() -> argparse.ArgumentParser:
         help="drive the leader with this policy instead ('classical' or a checkpoint path)",
     )
     p.add_argument(
+        "--shield",
+        action="store_true",
+        help="run the policy behind the safety shield (formation.shield.SafetyShield)",
+    )
+    p.add_argument("--shield-horizon-steps", type=int, default=3, help="with --shield")
+    p.add_argument("--shield-leader-turn-angle", type=float, default=0.6, help="rad")
+    p.add_argument("--shield-margin", type=float, default=1.0, help="m")
+    p.add_argument("--shield-turn-candidates", type=int, default=9)
+    p.add_argument(
         "--formation",
         nargs="+",
         default=["paper-3"],
@@ -554,6 +578,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--num-layouts must be >= 1")
     if args.leader_policy is not None and args.render is not None:
         parser.error("--render draws the policy alone: leave out --leader-policy")
+    if args.shield and args.render is not None:
+        parser.error("--render draws the policy alone: leave out --shield")
+    shield = None
+    if args.shield:
+        from formation.shield import check_shield_options
+
+        try:
+            shield = check_shield_options(
+                horizon_steps=args.shield_horizon_steps,
+                leader_turn_angle=args.shield_leader_turn_angle,
+                margin=args.shield_margin,
+                turn_candidates=args.shield_turn_candidates,
+            )
+        except ValueError as err:
+            parser.error(f"--shield: {err}")
     formations = []
     for name in args.formation:
         try:
@@ -585,6 +624,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     return_episodes=args.episodes,
                     formation_name=name,
                     leader_policy=args.leader_policy,
+                    shield=shield,
                 )
             )
         except (ValueError, RuntimeError, KeyError) as err:

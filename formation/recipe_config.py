@@ -103,6 +103,15 @@ class EvalSection:
 
 
 @dataclass
+class ShieldSection:
+    report_rows: bool = MISSING
+    horizon_steps: int = MISSING
+    leader_turn_angle: float = MISSING
+    margin: float = MISSING
+    turn_candidates: int = MISSING
+
+
+@dataclass
 class LoggerSection:
     backend: str = MISSING
     project: str = MISSING
@@ -132,6 +141,7 @@ class RecipeConfig:
     exploration: ExplorationSection = field(default_factory=ExplorationSection)
     train: TrainSection = field(default_factory=TrainSection)
     eval: EvalSection = field(default_factory=EvalSection)
+    shield: ShieldSection = field(default_factory=ShieldSection)
     logger: LoggerSection = field(default_factory=LoggerSection)
     checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
 

@@ -21,10 +21,12 @@ from formation.evaluate import evaluate, to_markdown  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
 from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
 from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
+from formation.shield import check_shield_options  # noqa: E402
 
 __all__ = [
     "write_report",
     "classical_rows",
+    "shield_options",
     "averaged_policy_sentence",
     "plot_learning_curves",
     "plot_success_curve",
@@ -145,12 +147,23 @@ def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
     return None
 
 
+def shield_options(cfg) -> dict | None:
+    """The :class:`~formation.shield.SafetyShield` options of the recipe's ``shield`` section,
+    checked, or ``None`` when ``shield.report_rows`` is false (no shielded rows)."""
+    section = cfg.get("shield")
+    if section is None or not section.report_rows:
+        return None
+    return check_shield_options(**{k: v for k, v in section.items() if k != "report_rows"})
+
+
 def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
     """The classical controller's results on each of ``cfg.eval.formations`` (in that order)
     over ``cfg.eval.num_layouts`` bank layouts, in the physics ``env_config`` (a trained
     checkpoint's ``"env_config"``; ``None``: SPEC.md's) with the leader's full steering range
-    (:meth:`~formation.config.EnvConfig.full_leader_steering`). They do not depend on any
-    training, so the recipe computes them first. The global torch RNG is left as it was."""
+    (:meth:`~formation.config.EnvConfig.full_leader_steering`); with ``shield.report_rows``,
+    each formation's row is followed by the same controller's behind the safety shield. They do
+    not depend on any training, so the recipe computes them first. The global torch RNG is left
+    as it was."""
     config = None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
     with torch.random.fork_rng(devices=[]):
         return _bank_rows(cfg, "classical", "classical", config)
@@ -158,7 +171,10 @@ def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
 
 def _bank_rows(cfg, policy, label: str, config) -> list[dict]:
     """``policy`` (an :func:`~formation.evaluate.evaluate` spec) on each of
-    ``cfg.eval.formations`` over ``cfg.eval.num_layouts`` bank layouts, labelled ``label``."""
+    ``cfg.eval.formations`` over ``cfg.eval.num_layouts`` bank layouts, labelled ``label``,
+    each followed by ``policy`` behind the safety shield when :func:`shield_options` says so."""
+    shield = shield_options(cfg)
+    variants = [(None, label)] + ([(shield, f"{label} + shield")] if shield else [])
     return [
         evaluate(
             policy,
@@ -167,9 +183,11 @@ def _bank_rows(cfg, policy, label: str, config) -> list[dict]:
             num_layouts=cfg.eval.num_layouts,
             device=cfg.device,
             formation_name=name,
-            policy_name=label,
+            policy_name=variant_label,
+            shield=options,
         )
         for name in cfg.eval.formations
+        for options, variant_label in variants
     ]
 
 
@@ -254,17 +272,32 @@ def write_report(
             "",
         ]
 
-    if classical and len(classical) != len(cfg.eval.formations):
+    per = 2 if shield_options(cfg) else 1  # rows per formation and policy
+    if classical and len(classical) != per * len(cfg.eval.formations):
         raise ValueError(
-            f"{len(classical)} classical rows for {len(cfg.eval.formations)} eval.formations"
+            f"{len(classical)} classical rows for {len(cfg.eval.formations)} eval.formations "
+            f"({per} each)"
         )
+    ddpg = _bank_rows(cfg, str(checkpoint), "ddpg", env_config)
     results = []
-    for i, row in enumerate(_bank_rows(cfg, str(checkpoint), "ddpg", env_config)):
-        results += [row, classical[i]] if classical else [row]
+    for i in range(len(cfg.eval.formations)):
+        results += ddpg[per * i : per * (i + 1)] + list(classical[per * i : per * (i + 1)])
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
     (out / "results.md").write_text(table)
     lines += ["## Evaluation on the bank (deterministic policy)", "", table, ""]
+    shield = shield_options(cfg)
+    if shield:
+        lines += [
+            "Rows `+ shield`: the same policy behind the safety shield "
+            "(`formation.shield.SafetyShield`, the recipe's `shield` section): a vehicle keeps "
+            f"its action unless holding it {shield['horizon_steps']} steps (the leader: long "
+            f"enough to turn {shield['leader_turn_angle']} rad) comes within "
+            f"{shield['margin']} m of a contact with what it senses, and otherwise takes the "
+            "nearest of the candidate actions that stays clear. The policy is unchanged; "
+            "training never used the shield.",
+            "",
+        ]
 
     if cfg.eval.render:
         lines += ["## One episode per formation (bank layout 0)", ""]

@@ -92,6 +92,13 @@ eval:
   compare_classical: true    # add the classical controller's rows to the report
   render: true               # a trajectory plot and an animation per formation
 
+shield:                      # a safety filter of the actions at evaluation: never in training (formation/shield.py)
+  report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows: recursive-27 85 -> 99 % (docs/evaluation.md)
+  horizon_steps: 3           # a vehicle keeps its action unless holding it this many steps comes within margin of a contact ...
+  leader_turn_angle: 0.6     # ... the leader's horizon: long enough to turn this far at its turn range, rad
+  margin: 1.0                # clearance kept beyond contact, m
+  turn_candidates: 9         # turn actions over [-1, 1] tried (each with the policy's acceleration and braking)
+
 logger:
   backend: csv               # csv | wandb | none
   project: formation         # wandb project

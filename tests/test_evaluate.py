@@ -331,3 +331,16 @@ def test_a_loaded_checkpoint_is_evaluated_in_its_own_physics(tmp_path):
     loaded = evaluate(load_checkpoint(path), "paper-5", num_layouts=2, policy_name="tiny")
     assert by_path["max_steps"] == loaded["max_steps"] == 20
     assert loaded == by_path
+
+
+def test_cli_shield(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    args = ["--policy", "classical", "--formation", "paper-3", "--num-layouts", "2"]
+    assert main([*args, "--max-steps", "40", "--shield", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())[0]["policy"] == "classical + shield"
+    with pytest.raises(SystemExit):
+        main([*args, "--shield", "--shield-margin", "-1"])
+    assert "--shield: margin must be a finite number >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, "--shield", "--render", str(tmp_path)])
+    assert "leave out --shield" in capsys.readouterr().err

@@ -118,12 +118,13 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         for k, v in last["actors"]["followers"].items()
     )
     results = json.loads((out / "results.json").read_text())
-    assert {(r["policy"], r["formation"]) for r in results} == {
-        ("ddpg", "paper-3"),
-        ("classical", "paper-3"),
-        ("ddpg", "paper-5"),
-        ("classical", "paper-5"),
-    }
+    # shield.report_rows: each policy alone and behind the safety shield, per formation
+    assert [(r["policy"], r["formation"]) for r in results] == [
+        (policy, name)
+        for name in ("paper-3", "paper-5")
+        for policy in ("ddpg", "ddpg + shield", "classical", "classical + shield")
+    ]
+    assert "Rows `+ shield`" in (out / "report.md").read_text()
 
     # resume continues from the checkpoint's counters, into a new folder
     resumed = tmp_path / "resumed"
@@ -204,6 +205,9 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
         ("eval.snapshot_interval_frames=-1", "eval.snapshot_interval_frames must be >= 0"),
         ("train.time_budget_s=-5", "train.time_budget_s must be >= 0"),
         ("train.budget_includes_report=maybe", "budget_includes_report"),
+        ("shield.horizon_steps=0", "shield: horizon_steps must be an integer >= 1"),
+        ("shield.margin=-1", "shield: margin must be a finite number >= 0"),
+        ("shield.horizon=3", "Key 'horizon' not in 'ShieldSection'"),
         ("exploration.teacher_share_init=1.5", "exploration.teacher_share_init must lie in [0, 1]"),
         (
             "exploration.teacher_share_fraction=0",
