@@ -1,0 +1,96 @@
+"""Cost and effect of the safety shield (:class:`formation.shield.SafetyShield`) on evaluation.
+
+    python benchmarks/shield_cost.py --checkpoint outputs/<run>/checkpoint.pt
+    python benchmarks/shield_cost.py --policy classical --formations paper-9 --threads 1
+
+For each formation: one :func:`~formation.evaluate.evaluate` over ``--num-layouts`` bank
+layouts without and with the shield (its default options), in the checkpoint's physics (the
+classical controller: SPEC.md's, or the checkpoint's with ``--checkpoint`` too, with its full
+leader steering as in the recipe's report). Prints the wall time (best of ``--repeats``), the
+success rate and how the episodes ended; ``--out`` also writes them as JSON. Not a test; run it
+on an idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from formation.config import EnvConfig  # noqa: E402
+from formation.evaluate import evaluate  # noqa: E402
+from formation.models import load_checkpoint  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, help="a recipe checkpoint (its physics)")
+    p.add_argument("--policy", choices=["checkpoint", "classical"], default="checkpoint")
+    p.add_argument(
+        "--formations", nargs="+", default=["paper-3", "paper-5", "paper-9", "recursive-27"]
+    )
+    p.add_argument("--num-layouts", type=int, default=100)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.policy == "checkpoint" and args.checkpoint is None:
+        p.error("--checkpoint is needed unless --policy classical")
+    physics = None
+    if args.checkpoint is not None:
+        if not args.checkpoint.is_file():
+            p.error(f"no checkpoint at {args.checkpoint}")
+        physics = EnvConfig.from_dict(load_checkpoint(args.checkpoint)["env_config"])
+    spec = str(args.checkpoint) if args.policy == "checkpoint" else "classical"
+    if spec == "classical" and physics is not None:
+        physics = physics.full_leader_steering()
+    rows = []
+    for name in args.formations:
+        for shield in (None, {}):
+            best, result = float("inf"), None
+            for _ in range(args.repeats):
+                t = time.perf_counter()
+                result = evaluate(
+                    spec, name, config=physics, num_layouts=args.num_layouts, shield=shield
+                )
+                best = min(best, time.perf_counter() - t)
+            ends = {k: round(v, 3) for k, v in result["end_rates"].items() if v}
+            row = {
+                "formation": name,
+                "shield": shield is not None,
+                "seconds": round(best, 3),
+                "success_rate": result["success_rate"],
+                "end_rates": ends,
+                "settled_rel": result["formation_error"]["overall"]["settled_rel"],
+            }
+            rows.append(row)
+            print(
+                f"{name:14s} shield={row['shield']!s:5s} {best:6.2f} s  "
+                f"success {100 * row['success_rate']:5.1f} %  ends {ends}",
+                flush=True,
+            )
+    if args.out is not None:
+        meta = {
+            "policy": spec,
+            "num_layouts": args.num_layouts,
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "machine": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+        }
+        args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
