@@ -287,7 +287,8 @@ def evaluate(
             and ``policy`` only the followers (:class:`LeaderSwap`); the env config still comes
             from ``config`` or ``policy``'s checkpoint.
         shield: ``True`` or a mapping of :class:`~formation.shield.SafetyShield` arguments
-            (``horizon_steps``, ``margin``, ``turn_candidates``, ``groups``): the policy's
+            (``horizon_steps``, ``leader_turn_angle``, ``margin``, ``turn_candidates``,
+            ``groups``): the policy's
             actions pass that safety shield (the label gains ``+ shield``); ``None``/``False``:
             the policy alone.
 
@@ -318,6 +319,8 @@ def evaluate(
     if leader_policy is not None:
         module = LeaderSwap(resolve_policy(leader_policy, env), module)
         label = policy_name or f"{label} (leader: {_policy_label(leader_policy)})"
+    if not (shield is None or isinstance(shield, bool | Mapping)):
+        raise TypeError(f"shield must be None, True, False or a mapping of options, got {shield!r}")
     if shield is not None and shield is not False:
         from formation.shield import SafetyShield
 
@@ -533,10 +536,10 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run the policy behind the safety shield (formation.shield.SafetyShield)",
     )
-    p.add_argument("--shield-horizon-steps", type=int, default=3, help="with --shield")
-    p.add_argument("--shield-leader-turn-angle", type=float, default=0.6, help="rad")
-    p.add_argument("--shield-margin", type=float, default=1.0, help="m")
-    p.add_argument("--shield-turn-candidates", type=int, default=9)
+    p.add_argument("--shield-horizon-steps", type=int, help="with --shield (default 3)")
+    p.add_argument("--shield-leader-turn-angle", type=float, help="rad (default 0.6)")
+    p.add_argument("--shield-margin", type=float, help="m (default 1.0)")
+    p.add_argument("--shield-turn-candidates", type=int, help="(default 9)")
     p.add_argument(
         "--formation",
         nargs="+",
@@ -581,16 +584,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.shield and args.render is not None:
         parser.error("--render draws the policy alone: leave out --shield")
     shield = None
+    options = {
+        "horizon_steps": args.shield_horizon_steps,
+        "leader_turn_angle": args.shield_leader_turn_angle,
+        "margin": args.shield_margin,
+        "turn_candidates": args.shield_turn_candidates,
+    }
+    options = {k: v for k, v in options.items() if v is not None}
+    if options and not args.shield:
+        flags = ", ".join("--shield-" + k.replace("_", "-") for k in options)
+        parser.error(f"{flags} without --shield")
     if args.shield:
         from formation.shield import check_shield_options
 
         try:
-            shield = check_shield_options(
-                horizon_steps=args.shield_horizon_steps,
-                leader_turn_angle=args.shield_leader_turn_angle,
-                margin=args.shield_margin,
-                turn_candidates=args.shield_turn_candidates,
-            )
+            shield = check_shield_options(**options)
         except ValueError as err:
             parser.error(f"--shield: {err}")
     formations = []

@@ -101,8 +101,10 @@ class SafetyShield:
             others act as their policy says (and are still seen as moving vehicles).
 
     Raises:
-        ValueError: a bad argument, or (when called) a NaN or infinite action from the policy,
-            which the shield would otherwise replace silently.
+        ValueError: a bad argument, an env with ``leader_slot_accel > 0`` (its leader's turn
+            rate ramps over the horizon, which the shield does not predict), or (when called) a
+            NaN or infinite action from the policy, which the shield would otherwise replace
+            silently.
     """
 
     GROUPS = ("leader", "followers")
@@ -120,6 +122,11 @@ class SafetyShield:
     ) -> None:
         if not isinstance(env, FormationEnv):
             raise TypeError(f"the shield needs the FormationEnv it filters for, got {env!r}")
+        if env.config.leader_slot_accel > 0:
+            raise ValueError(
+                "the shield holds each candidate's turn rate over its horizon; with "
+                "leader_slot_accel > 0 the env ramps the leader's turn rate instead: not supported"
+            )
         opts = check_shield_options(
             horizon_steps=horizon_steps,
             leader_turn_angle=leader_turn_angle,
@@ -198,7 +205,8 @@ class SafetyShield:
         worst = torch.full_like(omega, math.inf)
         leader = vehicle == 0
         horizon = torch.full_like(vehicle, self.horizon_steps)
-        if bool(leader.any()):
+        has_leader = bool(leader.any())
+        if has_leader:
             turn_steps = self.leader_turn_angle / (self.env.turn_range[env_index, 0] * dt)
             horizon = torch.where(
                 leader, turn_steps.ceil().long().clamp_min(self.horizon_steps), horizon
@@ -220,9 +228,10 @@ class SafetyShield:
                 vehicle_gap = (gap_sq.sqrt() - 2 * radius).masked_fill(~sensed_vehicle, math.inf)
                 step_gap = torch.minimum(step_gap, vehicle_gap.amin(-1))
                 others_at = others_next
-            if steps > self.horizon_steps:
-                # the leader's episode ends at the target: nothing after it counts
-                step_gap = step_gap.masked_fill((h >= horizon).unsqueeze(-1) | arrived, math.inf)
+            # beyond a row's horizon, and after the leader's predicted arrival (its episode ends
+            # at the target), nothing counts
+            step_gap = step_gap.masked_fill((h >= horizon).unsqueeze(-1) | arrived, math.inf)
+            if has_leader:
                 near = planar_norm(self.env.target - nxt) <= cfg.target_radius
                 arrived = arrived | (near & leader.unsqueeze(-1))
             worst = torch.minimum(worst, step_gap)
@@ -281,13 +290,18 @@ class SafetyShield:
             if a.numel() and not torch.isfinite(a.abs().amax()):
                 raise ValueError(f"({name!r}, 'action') from the policy contains NaN or inf")
         world = self.sense(tensordict)
-        turn = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).clamp(-1.0, 1.0)  # (B, n)
-        accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1]), dim=-1).clamp(-1.0, 1.0)
+        like = world["position"]  # the shield computes in the env's dtype
+        turn = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).to(like).clamp(-1.0, 1.0)  # (B, n)
+        accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1]), dim=-1).to(like)
+        accel = accel.clamp(-1.0, 1.0)
         rows = self._filtered.expand_as(turn)
         done = tensordict.get("done", None)
         if done is not None:  # a finished episode's actions no longer matter
             rows = rows & ~done.view(-1, 1)
         env_index, vehicle = torch.nonzero(rows, as_tuple=True)
+        self.last_override_count = 0
+        if env_index.numel() == 0:
+            return tensordict
         own_turn, own_accel = turn[env_index, vehicle], accel[env_index, vehicle]
         own = self.clearance(world, env_index, vehicle, own_turn[:, None], own_accel[:, None])[:, 0]
         unsafe = own < self.margin
@@ -304,7 +318,8 @@ class SafetyShield:
         turn = turn.index_put((env_index, vehicle), cand_turn.gather(-1, pick)[:, 0])
         accel = accel.index_put((env_index, vehicle), cand_accel.gather(-1, pick)[:, 0])
         tensordict.set(("leader", "action"), turn[:, :1, None].to(a_l.dtype))
-        tensordict.set(("followers", "action"), torch.stack((turn[:, 1:], accel[:, 1:]), -1))
+        followers = torch.stack((turn[:, 1:], accel[:, 1:]), -1)
+        tensordict.set(("followers", "action"), followers.to(a_f.dtype))
         return tensordict
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -344,3 +344,6 @@ def test_cli_shield(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*args, "--shield", "--render", str(tmp_path)])
     assert "leave out --shield" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, "--shield-margin", "2"])
+    assert "--shield-margin without --shield" in capsys.readouterr().err

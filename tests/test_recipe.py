@@ -421,7 +421,12 @@ def test_time_budget_keeps_the_classical_rows_time_for_the_report(tmp_path):
     assert timing["run_s"] >= timing["train_time_s"] + timing["report_s"]
     assert "run: " in proc.stdout
     results = json.loads((out / "results.json").read_text())
-    assert [r["policy"] for r in results] == ["ddpg", "classical"]
+    assert [r["policy"] for r in results] == [
+        "ddpg",
+        "ddpg + shield",
+        "classical",
+        "classical + shield",
+    ]
     assert "Budget: 0 s for the whole run" in (out / "report.md").read_text()
 
 

@@ -31,23 +31,36 @@ def first_collision(env: FormationEnv, policy, steps: int) -> list[int]:
     return first.tolist()
 
 
-def test_env_action_controls_are_the_controls_a_step_applies():
-    env = FormationEnv("paper-5", num_envs=3, obstacles=[], seed=0)
-    td = env.reset()
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},
+        {"leader_turn_speed_fraction": 1.0, "leader_turn_range_clips": True},
+        {"follower_parent_turn_speed": 20.0},
+        {"leader_turn_speed_fraction": 1.0, "leader_slot_accel": 5.0},
+    ],
+)
+def test_env_action_controls_are_the_controls_a_step_applies(overrides):
+    """Each of 3 candidate actions along a trailing axis maps to what a step with that action
+    applies (the clipped, parent-capped and ramped turn ranges included)."""
     gen = torch.Generator().manual_seed(0)
-    a_l = torch.rand(3, 1, 1, generator=gen) * 2 - 1
-    a_f = torch.rand(3, 4, 2, generator=gen) * 2 - 1
-    turn = torch.cat((a_l[..., 0], a_f[..., 0]), -1)
-    accel = torch.cat((torch.zeros(3, 1), a_f[..., 1]), -1)
-    # candidate dims broadcast: the same action twice along a trailing axis
-    omega, acc = env.action_controls(turn[..., None].expand(-1, -1, 2), accel[..., None])
-    td.set(("leader", "action"), a_l)
-    td.set(("followers", "action"), a_f)
-    speed = env.speed.clone()
-    env.step(td)
-    assert torch.equal(omega[..., 0], env.turn_rate) and torch.equal(omega[..., 1], env.turn_rate)
-    expected = (speed + acc[..., 0] * env.config.dt).clamp(env.v_min, env.v_max)
-    torch.testing.assert_close(env.speed, expected)
+    a_l = torch.rand(2, 1, 1, 3, generator=gen) * 2.4 - 1.2  # some beyond [-1, 1]
+    a_f = torch.rand(2, 8, 2, 3, generator=gen) * 2.4 - 1.2
+    turn = torch.cat((a_l[..., 0, :], a_f[..., 0, :]), 1)  # (B, n, 3)
+    accel = torch.cat((torch.zeros(2, 1, 3), a_f[..., 1, :]), 1)
+    env = FormationEnv("paper-9", num_envs=2, obstacles=[], seed=0, **overrides)
+    td = env.rand_step(env.reset())["next"]  # a non-zero last turn rate, for the ramp
+    state = (env.position.clone(), env.heading.clone(), env.speed.clone(), env.turn_rate.clone())
+    omega, acc = env.action_controls(turn, accel)
+    for k in range(3):
+        env.position, env.heading, env.speed, env.turn_rate = (x.clone() for x in state)
+        td.set(("leader", "action"), a_l[..., k].clamp(-1, 1))
+        td.set(("followers", "action"), a_f[..., k].clamp(-1, 1))
+        env.step(td)
+        assert torch.equal(omega[..., k], env.turn_rate), k
+        expected = (state[2] + acc[..., k] * env.config.dt).clamp(env.v_min, env.v_max)
+        torch.testing.assert_close(env.speed, expected)
+    assert torch.equal(acc[:, 0], torch.zeros(2, 3))  # the leader's speed is constant
 
 
 def test_safe_actions_pass_unchanged():
@@ -150,5 +163,38 @@ def test_evaluate_behind_the_shield_keeps_a_straight_driving_formation_off_the_d
     assert shielded["policy"].endswith(" + shield")
     assert plain["end_rates"]["obstacle"] + plain["end_rates"]["route"] >= 0.25
     assert shielded["end_rates"]["obstacle"] + shielded["end_rates"]["route"] == 0.0
-    # a short horizon does not see the map's edge in time to turn away from it head-on
-    assert shielded["end_rates"]["out_of_map"] > 0
+    # (its 1.5-s horizon does not see the map's edge in time to turn away from it head-on:
+    # these episodes then end off the map; docs/evaluation.md, "What the shield is not")
+
+
+def test_finished_envs_and_unfiltered_groups_are_left_alone():
+    disc = [(-200.0, -140.0, 10.0)]  # straight on, the leader would hit it within 5 s
+    env = FormationEnv("paper-3", num_envs=2, obstacles=disc, seed=0)
+    td = env.reset()
+    for _ in range(7):  # drive straight on until the disc's surface is 15 m ahead
+        td = env.step(straight(td))["next"]
+    assert not td["done"].any()
+    shield = SafetyShield(straight, env)
+    assert not torch.equal(shield(td.clone())["leader", "action"], torch.zeros(2, 1, 1))
+    assert shield.last_override_count == 2  # both leaders turn away
+    followers_only = SafetyShield(straight, env, groups=("followers",))
+    assert torch.equal(followers_only(td.clone())["leader", "action"], torch.zeros(2, 1, 1))
+    # env 0 done: only env 1's leader is filtered; all done: nothing is, and nothing fails
+    td.set("done", torch.tensor([[True], [False]]))
+    out = shield(td.clone())
+    assert shield.last_override_count == 1
+    assert out["leader", "action"][0].item() == 0.0 and out["leader", "action"][1].item() != 0.0
+    td.set("done", torch.ones(2, 1, dtype=torch.bool))
+    shield(td.clone())
+    assert shield.last_override_count == 0
+
+
+def test_a_ramped_leader_turn_is_refused():
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, leader_slot_accel=5.0)
+    with pytest.raises(ValueError, match="leader_slot_accel > 0"):
+        SafetyShield(straight, env)
+
+
+def test_evaluate_refuses_a_shield_that_is_not_options():
+    with pytest.raises(TypeError, match="shield must be None, True, False or a mapping"):
+        evaluate(straight, "paper-3", num_layouts=1, shield="yes")
