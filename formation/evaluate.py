@@ -581,8 +581,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--num-layouts must be >= 1")
     if args.leader_policy is not None and args.render is not None:
         parser.error("--render draws the policy alone: leave out --leader-policy")
-    if args.shield and args.render is not None:
-        parser.error("--render draws the policy alone: leave out --shield")
     shield = None
     options = {
         "horizon_steps": args.shield_horizon_steps,
@@ -653,9 +651,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         for label, tree in formations:
             name = label if label in PRESETS else Path(label).stem
             episode = record_episode(
-                spec, {"formation": tree, "config": config, "device": args.device}, args.layout
+                spec,
+                {"formation": tree, "config": config, "device": args.device},
+                args.layout,
+                shield=shield,
             )
-            stem = args.render / f"{_policy_label(spec)}_{name}_layout{args.layout}"
+            label = _policy_label(spec) + ("_shield" if shield else "")
+            stem = args.render / f"{label}_{name}_layout{args.layout}"
             plot_trajectories(episode, stem.with_suffix(".png"))
             animate(episode, stem.with_suffix(".gif"), fps=args.fps, stride=args.stride)
             print(f"wrote {stem}.png and {stem}.gif ({Event(episode['event']).name.lower()})")

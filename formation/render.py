@@ -68,6 +68,7 @@ def record_episode(
     env_kwargs: Mapping | None = None,
     layout: int = 0,
     max_steps: int | None = None,
+    shield: bool | Mapping | None = None,
 ) -> dict:
     """Runs one episode of one formation and returns its full state history.
 
@@ -82,6 +83,8 @@ def record_episode(
         layout: bank layout index (ignored when ``env_kwargs`` gives ``obstacles``).
         max_steps: stop after this many steps even if the episode has not ended (default: the
             env's ``max_steps``).
+        shield: ``True`` or a mapping of :class:`~formation.shield.SafetyShield` options: the
+            policy drives behind that safety shield.
 
     Returns:
         A dict of numpy arrays and scalars, ``T`` being the number of steps taken:
@@ -113,6 +116,12 @@ def record_episode(
         kwargs["bank_offset"] = int(layout)
     env = FormationEnv(**kwargs)
     module = resolve_policy(policy, env)
+    if not (shield is None or isinstance(shield, bool | Mapping)):
+        raise TypeError(f"shield must be None, True, False or a mapping of options, got {shield!r}")
+    if shield is not None and shield is not False:
+        from formation.shield import SafetyShield
+
+        module = SafetyShield(module, env, **(dict(shield) if isinstance(shield, Mapping) else {}))
     limit = env.config.max_steps if max_steps is None else int(max_steps)
 
     keys = ("position", "heading", "speed", "event")

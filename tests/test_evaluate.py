@@ -341,9 +341,8 @@ def test_cli_shield(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*args, "--shield", "--shield-margin", "-1"])
     assert "--shield: margin must be a finite number >= 0" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main([*args, "--shield", "--render", str(tmp_path)])
-    assert "leave out --shield" in capsys.readouterr().err
+    assert main([*args, "--max-steps", "10", "--shield", "--render", str(tmp_path)]) == 0
+    assert (tmp_path / "classical_shield_paper-3_layout0.gif").is_file()
     with pytest.raises(SystemExit):
         main([*args, "--shield-margin", "2"])
     assert "--shield-margin without --shield" in capsys.readouterr().err
