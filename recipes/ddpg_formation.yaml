@@ -93,7 +93,7 @@ eval:
   render: true               # a trajectory plot and an animation per formation
 
 shield:                      # a safety filter of the actions at evaluation: never in training (formation/shield.py)
-  report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows: recursive-27 85 -> 99 % (docs/evaluation.md)
+  report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows: README run recursive-27 86 -> 97 % (docs/evaluation.md)
   horizon_steps: 3           # a vehicle keeps its action unless holding it this many steps comes within margin of a contact ...
   leader_turn_angle: 0.6     # ... the leader's horizon: long enough to turn this far at its turn range, rad
   margin: 1.0                # clearance kept beyond contact, m
