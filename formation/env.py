@@ -620,8 +620,7 @@ class FormationEnv(EnvBase):
         if self.validate_actions:
             self._check_actions(a_l, a_f)
         omega, accel = self.action_controls(
-            torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1),
-            torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1]), dim=-1),
+            torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1), a_f[..., 1]
         )
         old_pos = self.position
         pos, heading, speed = unicycle_step(
@@ -684,8 +683,8 @@ class FormationEnv(EnvBase):
         Args:
             turn: ``(B, n, *k)`` every vehicle's turn action (the leader first), clamped to
                 [-1, 1]; ``*k``: any trailing dims, e.g. candidate actions.
-            accel: ``(B, n, *k)`` acceleration actions, clamped to [-1, 1]; the leader's is
-                ignored (its speed is constant).
+            accel: ``(B, N, *k)`` the followers' acceleration actions, clamped to [-1, 1]
+                (the leader's speed is constant).
 
         Returns:
             ``(omega, accel)``: ``(B, n, *k)`` turn rates (rad/s), within each vehicle's turn
@@ -705,7 +704,7 @@ class FormationEnv(EnvBase):
             step = self._leader_turn_step.view(-1, 1, *tail)
             leader = torch.minimum(torch.maximum(omega[:, :1], last - step), last + step)
             omega = torch.cat((leader, omega[:, 1:]), dim=1)
-        accel = torch.cat((torch.zeros_like(accel[:, :1]), accel[:, 1:].clamp(-1.0, 1.0)), dim=1)
+        accel = torch.cat((torch.zeros_like(accel[:, :1]), accel.clamp(-1.0, 1.0)), dim=1)
         return omega, accel * cfg.follower_max_accel
 
     # ------------------------------------------------------------------ pieces of a step

@@ -319,13 +319,10 @@ def evaluate(
     if leader_policy is not None:
         module = LeaderSwap(resolve_policy(leader_policy, env), module)
         label = policy_name or f"{label} (leader: {_policy_label(leader_policy)})"
-    if not (shield is None or isinstance(shield, bool | Mapping)):
-        raise TypeError(f"shield must be None, True, False or a mapping of options, got {shield!r}")
-    if shield is not None and shield is not False:
-        from formation.shield import SafetyShield
+    from formation.shield import shielded
 
-        options = dict(shield) if isinstance(shield, Mapping) else {}
-        module = SafetyShield(module, env, **options)
+    plain, module = module, shielded(module, env, shield)
+    if module is not plain:
         label = policy_name or f"{label} + shield"
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rec = _run_episodes(module, env)

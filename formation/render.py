@@ -115,13 +115,9 @@ def record_episode(
         kwargs["obstacles"] = "bank"
         kwargs["bank_offset"] = int(layout)
     env = FormationEnv(**kwargs)
-    module = resolve_policy(policy, env)
-    if not (shield is None or isinstance(shield, bool | Mapping)):
-        raise TypeError(f"shield must be None, True, False or a mapping of options, got {shield!r}")
-    if shield is not None and shield is not False:
-        from formation.shield import SafetyShield
+    from formation.shield import shielded
 
-        module = SafetyShield(module, env, **(dict(shield) if isinstance(shield, Mapping) else {}))
+    module = shielded(resolve_policy(policy, env), env, shield)
     limit = env.config.max_steps if max_steps is None else int(max_steps)
 
     keys = ("position", "heading", "speed", "event")

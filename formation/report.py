@@ -149,11 +149,13 @@ def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
 
 def shield_options(cfg) -> dict | None:
     """The :class:`~formation.shield.SafetyShield` options of the recipe's ``shield`` section,
-    checked, or ``None`` when ``shield.report_rows`` is false (no shielded rows)."""
+    checked (:func:`~formation.shield.check_shield_options`, whose ``ValueError`` names the bad
+    one), or ``None`` when ``shield.report_rows`` is false or the config has no such section."""
     section = cfg.get("shield")
-    if section is None or not section.report_rows:
+    if section is None:
         return None
-    return check_shield_options(**{k: v for k, v in section.items() if k != "report_rows"})
+    options = check_shield_options(**{k: v for k, v in section.items() if k != "report_rows"})
+    return options if section.report_rows else None
 
 
 def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
@@ -272,7 +274,8 @@ def write_report(
             "",
         ]
 
-    per = 2 if shield_options(cfg) else 1  # rows per formation and policy
+    shield = shield_options(cfg)
+    per = 2 if shield else 1  # rows per formation and policy
     if classical and len(classical) != per * len(cfg.eval.formations):
         raise ValueError(
             f"{len(classical)} classical rows for {len(cfg.eval.formations)} eval.formations "
@@ -286,7 +289,6 @@ def write_report(
     table = to_markdown(results)
     (out / "results.md").write_text(table)
     lines += ["## Evaluation on the bank (deterministic policy)", "", table, ""]
-    shield = shield_options(cfg)
     if shield:
         lines += [
             "Rows `+ shield`: the same policy behind the safety shield "

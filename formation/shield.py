@@ -21,6 +21,7 @@ dimensions; the only loop runs over the ``horizon_steps`` steps.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -33,7 +34,7 @@ from formation.geometry import (
     segment_point_distance_sq,
 )
 
-__all__ = ["SafetyShield", "check_shield_options"]
+__all__ = ["SafetyShield", "check_shield_options", "shielded"]
 
 
 def check_shield_options(
@@ -187,7 +188,7 @@ class SafetyShield:
         full_accel = torch.zeros_like(full_turn)
         full_turn[env_index, vehicle] = turn
         full_accel[env_index, vehicle] = accel
-        omega, acc = self.env.action_controls(full_turn, full_accel)
+        omega, acc = self.env.action_controls(full_turn, full_accel[:, 1:])
         omega, acc = omega[env_index, vehicle], acc[env_index, vehicle]  # (R, K)
         v_min = self.env.v_min[vehicle].unsqueeze(-1)
         v_max = self.env.v_max[vehicle].unsqueeze(-1)
@@ -324,3 +325,19 @@ class SafetyShield:
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.filter(self.policy(tensordict))
+
+
+def shielded(policy, env: FormationEnv, shield: bool | Mapping | None):
+    """``policy`` behind a :class:`SafetyShield` on ``env`` when ``shield`` is ``True`` (the
+    default options) or a mapping of its options; ``policy`` itself when ``None`` or ``False``.
+
+    Raises:
+        TypeError: ``shield`` of another type.
+    """
+    if shield is None or shield is False:
+        return policy
+    if shield is True:
+        return SafetyShield(policy, env)
+    if isinstance(shield, Mapping):
+        return SafetyShield(policy, env, **shield)
+    raise TypeError(f"shield must be None, True, False or a mapping of options, got {shield!r}")

@@ -47,7 +47,6 @@ from formation.models import (
     make_critic,
 )
 from formation.recipe_config import register_schema
-from formation.shield import check_shield_options
 from formation.teacher import TEACHER_KEY, ClassicalFollowerLabels, TeacherActionMix
 from formation.tree import as_formation
 
@@ -84,8 +83,10 @@ def check_config(cfg: DictConfig) -> None:
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
+    from formation.report import shield_options
+
     try:
-        check_shield_options(**{k: v for k, v in cfg.shield.items() if k != "report_rows"})
+        shield_options(cfg)
     except ValueError as err:
         raise ValueError(f"shield: {err}") from None
     if cfg.train.time_budget_s < 0:

@@ -8,7 +8,7 @@ import torch
 
 from formation import EnvConfig, FormationEnv
 from formation.evaluate import evaluate
-from formation.shield import SafetyShield, check_shield_options
+from formation.shield import SafetyShield, check_shield_options, shielded
 
 
 def straight(td):
@@ -47,11 +47,12 @@ def test_env_action_controls_are_the_controls_a_step_applies(overrides):
     a_l = torch.rand(2, 1, 1, 3, generator=gen) * 2.4 - 1.2  # some beyond [-1, 1]
     a_f = torch.rand(2, 8, 2, 3, generator=gen) * 2.4 - 1.2
     turn = torch.cat((a_l[..., 0, :], a_f[..., 0, :]), 1)  # (B, n, 3)
-    accel = torch.cat((torch.zeros(2, 1, 3), a_f[..., 1, :]), 1)
+    accel = a_f[..., 1, :]  # (B, N, 3): the followers' only
     env = FormationEnv("paper-9", num_envs=2, obstacles=[], seed=0, **overrides)
     td = env.rand_step(env.reset())["next"]  # a non-zero last turn rate, for the ramp
     state = (env.position.clone(), env.heading.clone(), env.speed.clone(), env.turn_rate.clone())
     omega, acc = env.action_controls(turn, accel)
+    assert omega.shape == acc.shape == (2, 9, 3)
     for k in range(3):
         env.position, env.heading, env.speed, env.turn_rate = (x.clone() for x in state)
         td.set(("leader", "action"), a_l[..., k].clamp(-1, 1))
@@ -198,3 +199,10 @@ def test_a_ramped_leader_turn_is_refused():
 def test_evaluate_refuses_a_shield_that_is_not_options():
     with pytest.raises(TypeError, match="shield must be None, True, False or a mapping"):
         evaluate(straight, "paper-3", num_layouts=1, shield="yes")
+
+
+def test_shielded_wraps_only_when_asked():
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
+    assert shielded(straight, env, None) is straight and shielded(straight, env, False) is straight
+    assert shielded(straight, env, True).margin == 1.0
+    assert shielded(straight, env, {"margin": 3.0}).margin == 3.0
