@@ -222,6 +222,18 @@ class EnvConfig:
     ``clamp((s - c) / this, 0, 1)``, s and c as in the clearance term, m. Steering back and
     forth costs the full weight in open space, and turning away from an obstacle costs
     nothing [ours; 0: the full weight everywhere]."""
+    leader_formation_weight: float = 0.0
+    """Weight of the leader's ``formation`` term, ``w`` times the mean of its followers'
+    ``formation`` terms, ``-w * mean_j min(|e_j| / d_j, formation_error_cap)``: the leader pays
+    for the slot error its path causes (a turn swings every slot, a path near a disc puts slots
+    in it), which it cannot see but its turns and clearances predict [ours; 0: SPEC.md §7 as
+    written]."""
+    leader_turn_change_per_range: bool = False
+    """True measures the ``turn_change`` term's change of turn rate against twice the episode's
+    turn range (:meth:`leader_turn_range`) instead of twice leader_max_turn_rate: the same cost
+    per unit of action whatever the formation's radius, so that a wide training formation,
+    whose range is a fraction of the limit, pays for jerks as a narrow one does [ours; False:
+    the limit]."""
     follower_clearance_weight: float = 0.0
     """Weight of the followers' clearance term, ``-w * clamp(1 - g / follower_clearance_distance,
     0, 1)``, g the gap between the follower's disc and the nearest obstacle surface:
@@ -282,6 +294,7 @@ class EnvConfig:
                 "need 0 <= follower_only_on_paths <= follower_only_obstacles",
             ),
             (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
+            (self.leader_formation_weight >= 0, "leader_formation_weight must be >= 0"),
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
             (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),

@@ -631,7 +631,12 @@ class FormationEnv(EnvBase):
         # a term weighs them
         turn_change = follower_turn_change = None
         if cfg.leader_turn_change_weight > 0:
-            turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * cfg.leader_max_turn_rate)
+            limit = (
+                self._turn_range[:, 0]
+                if cfg.leader_turn_change_per_range
+                else cfg.leader_max_turn_rate
+            )
+            turn_change = (omega[:, 0] - self.turn_rate[:, 0]) / (2 * limit)
         if cfg.follower_turn_change_weight > 0:
             follower_turn_change = (omega[:, 1:] - self.turn_rate[:, 1:]) / (
                 2 * cfg.follower_max_turn_rate
@@ -830,6 +835,16 @@ class FormationEnv(EnvBase):
         if turn_change is not None and cfg.leader_turn_change_free_distance > 0:
             room = (surface - clearance) / cfg.leader_turn_change_free_distance
             gate = room.clamp(0.0, 1.0)
+        gap = nearest_surface[:, 1:] - cfg.vehicle_radius if cfg.follower_clearance_weight else None
+        follow = follower_terms(
+            error,
+            self._slot_distance,
+            heading_error,
+            collided[:, 1:],
+            cfg,
+            gap,
+            follower_turn_change,
+        )
         lead = leader_terms(
             before,
             after,
@@ -841,16 +856,7 @@ class FormationEnv(EnvBase):
             cfg,
             turn_change,
             gate,
-        )
-        gap = nearest_surface[:, 1:] - cfg.vehicle_radius if cfg.follower_clearance_weight else None
-        follow = follower_terms(
-            error,
-            self._slot_distance,
-            heading_error,
-            collided[:, 1:],
-            cfg,
-            gap,
-            follower_turn_change,
+            follow["formation"].mean(-1) if cfg.leader_formation_weight > 0 else None,
         )
         return {
             "leader": {k: v.view(-1, 1, 1) for k, v in lead.items()},

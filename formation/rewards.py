@@ -12,7 +12,16 @@ from formation.config import EnvConfig
 
 __all__ = ["LEADER_TERMS", "FOLLOWER_TERMS", "leader_terms", "follower_terms"]
 
-LEADER_TERMS = ("progress", "goal", "collision", "steering", "clearance", "turn", "turn_change")
+LEADER_TERMS = (
+    "progress",
+    "goal",
+    "collision",
+    "steering",
+    "clearance",
+    "turn",
+    "turn_change",
+    "formation",
+)
 FOLLOWER_TERMS = ("formation", "heading", "in_slot", "collision", "clearance", "turn_change")
 
 
@@ -27,6 +36,7 @@ def leader_terms(
     config: EnvConfig,
     turn_change_fraction: torch.Tensor | None = None,
     turn_change_gate: torch.Tensor | None = None,
+    formation_mean: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Leader terms, each of the inputs' shape.
 
@@ -42,6 +52,8 @@ def leader_terms(
         turn_change_fraction: ``(omega_t - omega_{t-1}) / (2 leader_max_turn_rate)``, in
             [-1, 1] (None: 0).
         turn_change_gate: multiplies the ``turn_change`` term, in [0, 1] (None: 1).
+        formation_mean: the mean of the leader's followers' ``formation`` terms, <= 0 (None:
+            0).
 
     Returns:
         ``progress`` = (d_t - d_{t+1}) / (v dt) in [-1, 1]; ``goal`` = +goal_reward on arrival;
@@ -52,7 +64,8 @@ def leader_terms(
         -leader_turn_weight * max(turn_speed_fraction - 1, 0)^2, turns the followers can follow
         (0 by default); ``turn_change`` = -leader_turn_change_weight * turn_change_fraction^2,
         no steering back and forth from step to step (0 by default), times
-        ``turn_change_gate``.
+        ``turn_change_gate``; ``formation`` = leader_formation_weight * formation_mean, the
+        slot error its path causes (0 by default).
     """
     if turn_change_fraction is None:
         turn_change_fraction = torch.zeros_like(turn_fraction)
@@ -68,6 +81,11 @@ def leader_terms(
         "clearance": -config.leader_clearance_weight * (1.0 - clearance_fraction).clamp(0.0, 1.0),
         "turn": -config.leader_turn_weight * (turn_speed_fraction - 1.0).clamp_min(0.0).square(),
         "turn_change": turn_change,
+        "formation": (
+            torch.zeros_like(turn_fraction)
+            if formation_mean is None
+            else config.leader_formation_weight * formation_mean
+        ),
     }
 
 

@@ -319,6 +319,49 @@ def test_leader_turn_change_fades_near_obstacles():
     assert mid == pytest.approx(expected, abs=1e-5)
 
 
+def test_leader_turn_change_per_range_costs_the_same_per_unit_of_action():
+    # paper-9's radius gives the leader a turn range below leader_max_turn_rate; full left then
+    # full right is a change of 2 ranges: the whole weight per range, a fraction per limit
+    def reversal(**overrides):
+        env = FormationEnv("paper-9", num_envs=1, obstacles=[], seed=0, **overrides)
+        td = env.reset()
+        for command in (1.0, -1.0):
+            td["leader", "action"] = torch.full((1, 1, 1), command)
+            td["followers", "action"] = torch.zeros(1, 8, 2)
+            td = env.step(td)["next"]
+        return float(td["leader", "reward_terms", "turn_change"]), env
+
+    weights = dict(leader_turn_change_weight=0.5, leader_turn_speed_fraction=1.0)
+    per_range, env = reversal(leader_turn_change_per_range=True, **weights)
+    per_limit, _ = reversal(**weights)
+    share = float(env.turn_range[0, 0]) / env.config.leader_max_turn_rate
+    assert share < 0.5
+    assert per_range == pytest.approx(-0.5, abs=1e-5)
+    assert per_limit == pytest.approx(-0.5 * share**2, abs=1e-5)
+
+
+def test_leader_formation_term_is_its_followers_mean_formation_term():
+    def step(**overrides):
+        env = FormationEnv("paper-5", num_envs=3, seed=0, **overrides)
+        td = env.reset()
+        gen = torch.Generator().manual_seed(1)
+        td["leader", "action"] = torch.rand(3, 1, 1, generator=gen) * 2 - 1
+        td["followers", "action"] = torch.rand(3, 4, 2, generator=gen) * 2 - 1
+        return env.step(td)["next"]
+
+    weighted, plain = step(leader_formation_weight=2.5), step()
+    followers = weighted["followers", "reward_terms", "formation"][..., 0]  # (B, N)
+    assert (followers < 0).all()
+    leader = weighted["leader", "reward_terms", "formation"].view(-1)
+    assert torch.allclose(leader, 2.5 * followers.mean(-1))
+    assert (plain["leader", "reward_terms", "formation"] == 0).all()
+    # the term is part of the leader's reward, and the rest of its reward is unchanged
+    gap = weighted["leader", "reward"] - plain["leader", "reward"]
+    assert torch.allclose(gap.view(-1), leader, atol=1e-6)
+    with pytest.raises(ValueError, match="leader_formation_weight"):
+        FormationEnv("paper-3", num_envs=1, leader_formation_weight=-1.0)
+
+
 def _one_disc_env(index: int, disc: tuple[float, float, float]) -> FormationEnv:
     """paper-3, one follower-only disc per layout, every disc inactive but ``index``."""
     from formation.scenario import INACTIVE

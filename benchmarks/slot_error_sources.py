@@ -1,0 +1,167 @@
+"""Where the settled slot error comes from: near obstacles, after a parent's turn, or in the open.
+
+    python benchmarks/slot_error_sources.py --checkpoint outputs/<run>/checkpoint.pt
+    python benchmarks/slot_error_sources.py --checkpoint <run> --policy classical
+
+Drives one episode per bank layout (``--num-layouts``) with the deterministic policy, in the
+checkpoint's evaluation physics (the classical controller: with the checkpoint's full leader
+steering, as in the recipe's report), and sorts every follower's slot error after the settling
+time (20 s, as the settled error of :func:`~formation.evaluate.evaluate`) into four situations,
+first match wins:
+
+- ``slot in an obstacle``: the follower is within ``--near`` m of a disc's surface and its slot
+  within ``--slot-near`` m of one (or inside): no follower can hold that slot;
+- ``near an obstacle``: within ``--near`` m of a disc's surface, its slot clear;
+- ``after a parent's turn``: in the open, and its parent changed its turn rate by more than
+  ``--jerk`` rad/s from one step to the next within the last ``--window`` steps;
+- ``open, parent steady``: the rest.
+
+Prints, per formation and situation, the share of the settled samples, their mean error (m)
+and their share of the settled error; the first line, the mean over all samples (m), which
+weighs long episodes more than the evaluation's settled error (a mean of per-episode means)
+does. ``--out`` also writes them as JSON. A diagnostic, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from formation.config import EnvConfig  # noqa: E402
+from formation.env import FormationEnv  # noqa: E402
+from formation.evaluate import resolve_policy  # noqa: E402
+from formation.models import load_checkpoint  # noqa: E402
+
+SITUATIONS = (
+    "slot in an obstacle",
+    "near an obstacle",
+    "after a parent's turn",
+    "open, parent steady",
+)
+
+
+def surface_gap(points: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
+    """``(B, N)`` distance from each point ``(B, N, 2)`` to the nearest disc surface of its
+    env's ``obstacles`` ``(B, M, 3)`` (x, y, radius), m; negative inside a disc."""
+    centre, radius = obstacles[:, None, :, :2], obstacles[:, None, :, 2]
+    return (torch.linalg.vector_norm(points[:, :, None] - centre, dim=-1) - radius).amin(-1)
+
+
+def error_sources(
+    policy,
+    env: FormationEnv,
+    *,
+    settle_time: float = 20.0,
+    near: float = 25.0,
+    slot_near: float = 3.0,
+    jerk: float = 0.1,
+    window: int = 10,
+) -> dict[str, dict[str, float]]:
+    """Runs one episode per env of ``env`` and sorts the settled slot errors by situation.
+
+    Returns:
+        ``{situation: {"samples": count, "error_sum_m": sum of the errors, m}}`` over every
+        (step after ``settle_time``, running episode, follower).
+    """
+    cfg = env.config
+    parent = env.parent_index  # (N,) vehicle index of each follower's parent
+    b, n = env.num_envs, env.num_vehicles
+    settle = round(settle_time / cfg.dt)
+    since_jerk = torch.full((b, n), window, dtype=torch.int64)
+    finished = torch.zeros(b, dtype=torch.bool)
+    sums = {s: [0, 0.0] for s in SITUATIONS}
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        last_turn = env.turn_rate.clone()
+        for step in range(cfg.max_steps):
+            nxt = env.step(policy(td))["next"]
+            jerked = (env.turn_rate - last_turn).abs() > jerk
+            since_jerk = torch.where(jerked, 0, since_jerk + 1)
+            last_turn = env.turn_rate.clone()
+            if step + 1 >= settle:  # the step's time is (step + 1) dt
+                error = nxt["followers", "slot_error"][..., 0]  # (B, N), m
+                running = (~finished).unsqueeze(-1).expand_as(error)
+                close = surface_gap(env.position[:, 1:], env.obstacles) < near
+                slot_blocked = surface_gap(nxt["followers", "slot"], env.obstacles) < slot_near
+                turned = since_jerk[:, parent] < window
+                masks = (
+                    close & slot_blocked,
+                    close & ~slot_blocked,
+                    ~close & turned,
+                    ~close & ~turned,
+                )
+                for situation, mask in zip(SITUATIONS, masks, strict=True):
+                    mask = mask & running
+                    sums[situation][0] += int(mask.sum())
+                    sums[situation][1] += float(error[mask].sum())
+            finished |= nxt["done"].view(-1)
+            if bool(finished.all()):
+                break
+            td = nxt
+    return {s: {"samples": c, "error_sum_m": e} for s, (c, e) in sums.items()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, required=True, help="a recipe checkpoint")
+    p.add_argument("--policy", choices=["checkpoint", "classical"], default="checkpoint")
+    p.add_argument(
+        "--formations", nargs="+", default=["paper-3", "paper-5", "paper-9", "recursive-27"]
+    )
+    p.add_argument("--num-layouts", type=int, default=100)
+    p.add_argument("--near", type=float, default=25.0, help="m from a disc's surface")
+    p.add_argument("--slot-near", type=float, default=3.0, help="m from the slot to a surface")
+    p.add_argument("--jerk", type=float, default=0.1, help="rad/s change of turn rate in a step")
+    p.add_argument("--window", type=int, default=10, help="steps a parent's turn counts")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if not args.checkpoint.is_file():
+        p.error(f"no checkpoint at {args.checkpoint}")
+    if min(args.near, args.jerk) <= 0 or args.window < 1 or args.num_layouts < 1:
+        p.error("--near and --jerk must be > 0, --window and --num-layouts >= 1")
+    config = EnvConfig.from_dict(load_checkpoint(args.checkpoint)["env_config"]).evaluation()
+    spec = str(args.checkpoint)
+    if args.policy == "classical":
+        config, spec = config.full_leader_steering(), "classical"
+    rows = []
+    for name in args.formations:
+        env = FormationEnv(name, num_envs=args.num_layouts, obstacles="bank", config=config)
+        sources = error_sources(
+            resolve_policy(spec, env),
+            env,
+            near=args.near,
+            slot_near=args.slot_near,
+            jerk=args.jerk,
+            window=args.window,
+        )
+        samples = sum(v["samples"] for v in sources.values())
+        total = sum(v["error_sum_m"] for v in sources.values())
+        print(f"{args.policy} {name}: settled slot error {total / max(samples, 1):.3f} m")
+        for situation, v in sources.items():
+            mean = v["error_sum_m"] / max(v["samples"], 1)
+            share = 100 * v["samples"] / max(samples, 1)
+            part = 100 * v["error_sum_m"] / max(total, 1e-9)
+            print(
+                f"  {situation:22s} samples {share:5.1f} %  mean {mean:6.2f} m"
+                f"  share of the error {part:5.1f} %"
+            )
+        rows.append({"formation": name, "policy": args.policy, "sources": sources})
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
