@@ -294,13 +294,13 @@ def test_leader_turn_change_term():
     assert values == pytest.approx([-0.5 * 0.25, 0.0, -0.5], abs=1e-6)
 
 
-def _reversal_penalty(obstacles, **overrides):
+def _reversal_penalty(obstacles, formation="paper-3", **overrides):
     """The leader's turn_change term when it steers full left, then full right."""
-    env = FormationEnv("paper-3", num_envs=1, obstacles=obstacles, seed=0, **overrides)
+    env = FormationEnv(formation, num_envs=1, obstacles=obstacles, seed=0, **overrides)
     td = env.reset()
     for command in (1.0, -1.0):
         td["leader", "action"] = torch.full((1, 1, 1), command)
-        td["followers", "action"] = torch.zeros(1, 2, 2)
+        td["followers", "action"] = torch.zeros(1, env.num_followers, 2)
         td = env.step(td)["next"]
     return float(td["leader", "reward_terms", "turn_change"]), env
 
@@ -322,18 +322,9 @@ def test_leader_turn_change_fades_near_obstacles():
 def test_leader_turn_change_per_range_costs_the_same_per_unit_of_action():
     # paper-9's radius gives the leader a turn range below leader_max_turn_rate; full left then
     # full right is a change of 2 ranges: the whole weight per range, a fraction per limit
-    def reversal(**overrides):
-        env = FormationEnv("paper-9", num_envs=1, obstacles=[], seed=0, **overrides)
-        td = env.reset()
-        for command in (1.0, -1.0):
-            td["leader", "action"] = torch.full((1, 1, 1), command)
-            td["followers", "action"] = torch.zeros(1, 8, 2)
-            td = env.step(td)["next"]
-        return float(td["leader", "reward_terms", "turn_change"]), env
-
     weights = dict(leader_turn_change_weight=0.5, leader_turn_speed_fraction=1.0)
-    per_range, env = reversal(leader_turn_change_per_range=True, **weights)
-    per_limit, _ = reversal(**weights)
+    per_range, env = _reversal_penalty([], "paper-9", leader_turn_change_per_range=True, **weights)
+    per_limit, _ = _reversal_penalty([], "paper-9", **weights)
     share = float(env.turn_range[0, 0]) / env.config.leader_max_turn_rate
     assert share < 0.5
     assert per_range == pytest.approx(-0.5, abs=1e-5)
