@@ -16,7 +16,8 @@ first match wins:
   ``--jerk`` rad/s from one step to the next within the last ``--window`` steps;
 - ``open, parent steady``: the rest.
 
-Prints, per formation and situation, the share of the settled samples, their mean error (m)
+Prints, per formation, the leader's mean ``|omega_t - omega_{t-1}|`` over the same steps (rad/s)
+and, per situation, the share of the settled samples, their mean error (m)
 and their share of the settled error; the first line, the mean over all samples (m), which
 weighs long episodes more than the evaluation's settled error (a mean of per-episode means)
 does. ``--out`` also writes them as JSON. A diagnostic, not a test.
@@ -69,7 +70,9 @@ def error_sources(
 
     Returns:
         ``{situation: {"samples": count, "error_sum_m": sum of the errors, m}}`` over every
-        (step after ``settle_time``, running episode, follower).
+        (step after ``settle_time``, running episode, follower), and under ``"leader"``
+        ``{"steps": count, "turn_change_sum": sum of |omega_t - omega_{t-1}|, rad/s}`` over
+        the same (step, running episode) pairs.
     """
     cfg = env.config
     parent = env.parent_index  # (N,) vehicle index of each follower's parent
@@ -78,13 +81,14 @@ def error_sources(
     since_jerk = torch.full((b, n), window, dtype=torch.int64)
     finished = torch.zeros(b, dtype=torch.bool)
     sums = {s: [0, 0.0] for s in SITUATIONS}
+    leader = [0, 0.0]
     td = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         last_turn = env.turn_rate.clone()
         for step in range(cfg.max_steps):
             nxt = env.step(policy(td))["next"]
-            jerked = (env.turn_rate - last_turn).abs() > jerk
-            since_jerk = torch.where(jerked, 0, since_jerk + 1)
+            change = (env.turn_rate - last_turn).abs()  # (B, n), rad/s
+            since_jerk = torch.where(change > jerk, 0, since_jerk + 1)
             last_turn = env.turn_rate.clone()
             if step + 1 >= settle:  # the step's time is (step + 1) dt
                 error = nxt["followers", "slot_error"][..., 0]  # (B, N), m
@@ -98,6 +102,8 @@ def error_sources(
                     ~close & turned,
                     ~close & ~turned,
                 )
+                leader[0] += int((~finished).sum())
+                leader[1] += float(change[~finished, 0].sum())
                 for situation, mask in zip(SITUATIONS, masks, strict=True):
                     mask = mask & running
                     sums[situation][0] += int(mask.sum())
@@ -106,7 +112,9 @@ def error_sources(
             if bool(finished.all()):
                 break
             td = nxt
-    return {s: {"samples": c, "error_sum_m": e} for s, (c, e) in sums.items()}
+    out = {s: {"samples": c, "error_sum_m": e} for s, (c, e) in sums.items()}
+    out["leader"] = {"steps": leader[0], "turn_change_sum": leader[1]}
+    return out
 
 
 def main(argv=None) -> int:
@@ -145,10 +153,16 @@ def main(argv=None) -> int:
             jerk=args.jerk,
             window=args.window,
         )
-        samples = sum(v["samples"] for v in sources.values())
-        total = sum(v["error_sum_m"] for v in sources.values())
-        print(f"{args.policy} {name}: settled slot error {total / max(samples, 1):.3f} m")
-        for situation, v in sources.items():
+        parts = [sources[s] for s in SITUATIONS]
+        samples = sum(v["samples"] for v in parts)
+        total = sum(v["error_sum_m"] for v in parts)
+        lead = sources["leader"]
+        print(
+            f"{args.policy} {name}: settled slot error {total / max(samples, 1):.3f} m, the"
+            f" leader's mean |dw| {lead['turn_change_sum'] / max(lead['steps'], 1):.4f} rad/s"
+        )
+        for situation in SITUATIONS:
+            v = sources[situation]
             mean = v["error_sum_m"] / max(v["samples"], 1)
             share = 100 * v["samples"] / max(samples, 1)
             part = 100 * v["error_sum_m"] / max(total, 1e-9)

@@ -54,6 +54,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from formation.config import EnvConfig
 from formation.env import FormationEnv
 from formation.events import Event
+from formation.shield import check_shield_options, shielded
 from formation.tree import PRESETS, Formation, FormationError, as_formation
 
 __all__ = ["evaluate", "to_markdown", "resolve_policy", "LeaderSwap", "END_KINDS", "main"]
@@ -319,8 +320,6 @@ def evaluate(
     if leader_policy is not None:
         module = LeaderSwap(resolve_policy(leader_policy, env), module)
         label = policy_name or f"{label} (leader: {_policy_label(leader_policy)})"
-    from formation.shield import shielded
-
     plain, module = module, shielded(module, env, shield)
     if module is not plain:
         label = policy_name or f"{label} + shield"
@@ -590,8 +589,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         flags = ", ".join("--shield-" + k.replace("_", "-") for k in options)
         parser.error(f"{flags} without --shield")
     if args.shield:
-        from formation.shield import check_shield_options
-
         try:
             shield = check_shield_options(**options)
         except ValueError as err:

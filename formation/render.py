@@ -104,6 +104,7 @@ def record_episode(
     from formation.config import EnvConfig
     from formation.env import FormationEnv
     from formation.evaluate import resolve_policy
+    from formation.shield import shielded
 
     kwargs = dict(env_kwargs or {})
     kwargs["num_envs"] = 1
@@ -115,8 +116,6 @@ def record_episode(
         kwargs["obstacles"] = "bank"
         kwargs["bank_offset"] = int(layout)
     env = FormationEnv(**kwargs)
-    from formation.shield import shielded
-
     module = shielded(resolve_policy(policy, env), env, shield)
     limit = env.config.max_steps if max_steps is None else int(max_steps)
 
