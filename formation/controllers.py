@@ -446,7 +446,10 @@ class ClassicalController(TensorDictModuleBase):
         env: a :class:`~formation.env.FormationEnv`: its formation, config and target are used,
             and its obstacle map ``env.obstacles`` ``(B, M, 3)`` is read at every call (the
             controller has a map). Alternatively give ``formation``, ``config`` and
-            ``obstacles``. The module is moved to the env's device.
+            ``obstacles``. The module is moved to the env's device. With an env that draws
+            mix formations (``mix=[...]``), each follower's law follows its episode's tree
+            (``env.episode_trees()``, read at every call); the leader's limits stay those of
+            ``env.formation``.
         formation: the formation, when no ``env`` is given.
         config: the env's :class:`~formation.config.EnvConfig`, when no ``env`` is given
             (default: SPEC.md's values).
@@ -585,20 +588,19 @@ class ClassicalController(TensorDictModuleBase):
         parent_turn_speed: float = 20.0,
     ) -> None:
         super().__init__()
+        self._episode_trees = None
         if env is not None:
-            if env.mixed:
-                raise ValueError(
-                    "ClassicalController follows the env's formation tree; an env with mix "
-                    "formations draws other trees for some episodes"
-                )
             formation, config = env.formation, env.config
-            # A closure, not an attribute: the env (an nn.Module) must not become a submodule.
+            # Closures, not attributes: the env (an nn.Module) must not become a submodule.
             self._obstacles = lambda: env.obstacles
+            if env.mixed:
+                self._episode_trees = env.episode_trees
         else:
             if formation is None:
                 raise ValueError("ClassicalController needs an env, or a formation")
             self._obstacles = obstacles
         self.formation = as_formation(formation)
+        trees = env.trees if env is not None else [self.formation]
         self.config = config if config is not None else EnvConfig()
         cfg = self.config
         self.in_keys = [
@@ -631,8 +633,6 @@ class ClassicalController(TensorDictModuleBase):
         # the env's leader turn rate per unit of action (formation-aware when the config says so)
         radius = torch.tensor(self.formation.radius())
         self.leader_action_scale = float(cfg.leader_action_scale(radius))
-        # A follower of the leader: its observation carries the leader's last turn rate.
-        self._leader_child = int(torch.nonzero(self.formation.parent_index == 0)[0, 0])
         self.leader_heading_gain = float(leader_heading_gain)
         self.position_gain = float(position_gain)
         self.max_correction = float(max_correction)
@@ -669,22 +669,46 @@ class ClassicalController(TensorDictModuleBase):
         )
         self.wall_clearance = cfg.map_half_size - max(abs(v) for v in cfg.target) - 5.0
         self.parent_turn_speed = float(parent_turn_speed)
-        self.register_buffer("follower_turn_cap", self._subtree_turn_caps())
         self.register_buffer("target", torch.tensor(cfg.target, dtype=torch.float32))
-        self.register_buffer("parent_index", self.formation.parent_index.clone())
-        limits = torch.full((self.formation.num_vehicles,), cfg.follower_max_turn_rate)
-        limits[0] = cfg.leader_max_turn_rate
-        self.register_buffer("parent_turn_limit", limits[self.formation.parent_index])
+        # Per tree (T = 1, or the env's formation then its mix formations), (T, N): each
+        # follower's parent, turn-rate cap and its parent's turn-rate limit; (T,) a follower of
+        # the leader, whose observation carries the leader's last turn rate.
+        self.register_buffer("tree_parent", torch.stack([t.parent_index for t in trees]))
+        self.register_buffer(
+            "tree_turn_cap", torch.stack([self._subtree_turn_caps(t) for t in trees])
+        )
+        limits = torch.tensor([cfg.leader_max_turn_rate, cfg.follower_max_turn_rate])
+        self.register_buffer("tree_parent_turn_limit", limits[(self.tree_parent > 0).long()])
+        self.register_buffer(
+            "tree_leader_child", (self.tree_parent == 0).int().argmax(-1, keepdim=True)
+        )
+        self._leader_child = int(self.tree_leader_child[0, 0])
         if env is not None:
             self.to(env.device)
 
-    def _subtree_turn_caps(self) -> torch.Tensor:
-        """``(N,)`` every follower's turn-rate cap, rad/s: ``parent_turn_speed`` over the largest
-        nominal distance from it to one of its descendants (the env's limit for a leaf)."""
-        f, cfg = self.formation, self.config
-        radius = subtree_radius(f.nominal_offsets()[None], f.parent_index[None], f.depth)[0]
+    @property
+    def parent_index(self) -> torch.Tensor:
+        """``(N,)`` each follower's parent in the formation, vehicle index (0: the leader)."""
+        return self.tree_parent[0]
+
+    @property
+    def follower_turn_cap(self) -> torch.Tensor:
+        """``(N,)`` the formation's followers' turn-rate caps, rad/s."""
+        return self.tree_turn_cap[0]
+
+    @property
+    def parent_turn_limit(self) -> torch.Tensor:
+        """``(N,)`` each follower's parent's turn-rate limit in the formation, rad/s."""
+        return self.tree_parent_turn_limit[0]
+
+    def _subtree_turn_caps(self, tree: Formation) -> torch.Tensor:
+        """``(N,)`` every follower's turn-rate cap in ``tree``, rad/s: ``parent_turn_speed`` over
+        the largest nominal distance from it to one of its descendants (the env's limit for a
+        leaf)."""
+        offsets, parent = tree.nominal_offsets()[None], tree.parent_index[None]
+        radius = subtree_radius(offsets, parent, tree.depth)[0]
         cap = self.parent_turn_speed / radius[1:].clamp_min(1e-6)
-        return cap.clamp(max=cfg.follower_max_turn_rate)
+        return cap.clamp(max=self.config.follower_max_turn_rate)
 
     # ------------------------------------------------------------------ obstacles
     def obstacles(self, batch: int, like: torch.Tensor) -> torch.Tensor:
@@ -774,6 +798,8 @@ class ClassicalController(TensorDictModuleBase):
         slot: torch.Tensor,
         parent_turn_rate: torch.Tensor,
         obstacles: torch.Tensor,
+        parents: torch.Tensor | None = None,
+        turn_cap: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Every follower's turn rate and acceleration.
 
@@ -783,14 +809,26 @@ class ClassicalController(TensorDictModuleBase):
             slot: ``(B, N, 2)`` the followers' desired positions, world frame, m.
             parent_turn_rate: ``(B, N)`` each follower's parent's turn rate, rad/s.
             obstacles: ``(B, M, 3)``.
+            parents: ``(B, N)`` each follower's parent per env, vehicle indices (None: the
+                formation's, :attr:`parent_index`).
+            turn_cap: ``(B, N)`` the followers' turn-rate caps, rad/s (None: the formation's,
+                :attr:`follower_turn_cap`).
 
         Returns:
             ``(omega, accel)``: ``(B, N)`` rad/s and m/s^2, within the env's limits.
         """
         cfg = self.config
-        idx = self.parent_index
         own_pos, own_heading, own_speed = position[:, 1:], heading[:, 1:], speed[:, 1:]
-        parent_pos, parent_heading, parent_speed = position[:, idx], heading[:, idx], speed[:, idx]
+        if parents is None:
+            idx = self.parent_index
+            parent_pos, parent_heading, parent_speed = (
+                position[:, idx],
+                heading[:, idx],
+                speed[:, idx],
+            )
+        else:
+            parent_pos = position.gather(1, parents.unsqueeze(-1).expand(-1, -1, 2))
+            parent_heading, parent_speed = heading.gather(1, parents), speed.gather(1, parents)
         # The parent's turn rate, capped so that its rotation moves the slot at most
         # max_feedforward_speed (a chattering parent must not shake its children).
         offset = slot - parent_pos
@@ -830,7 +868,8 @@ class ClassicalController(TensorDictModuleBase):
         # A follower with children turns at most parent_turn_speed / (its subtree's radius),
         # unless it is avoiding an obstacle: its heading swings move its children's slots.
         avoiding = wrap_angle(direction - desired).abs() > 1e-3
-        cap = torch.where(avoiding, cfg.follower_max_turn_rate, self.follower_turn_cap)
+        cap = self.follower_turn_cap if turn_cap is None else turn_cap
+        cap = torch.where(avoiding, cfg.follower_max_turn_rate, cap)
         omega = torch.minimum(torch.maximum(omega, -cap), cap)
         # Desired speed: the desired velocity's size (its backward part dropped), projected on
         # the current heading.
@@ -919,8 +958,9 @@ class ClassicalController(TensorDictModuleBase):
 
     def _state(self, tensordict: TensorDictBase):
         """``(position (B, n, 2), heading (B, n), speed (B, n), obstacles (B, M, 3), parent_turn
-        (B, N), last_leader_turn (B, 1))`` from an env's output: every vehicle, the leader first,
-        world frame, m, rad, m/s, rad/s."""
+        (B, N), last_leader_turn (B, 1), parents (B, N), turn_cap (B, N))`` from an env's output:
+        every vehicle, the leader first, world frame, m, rad, m/s, rad/s; ``parents`` and
+        ``turn_cap`` are each episode's tree's, or None when every env has the formation's."""
         lp = tensordict.get(("leader", "position"))
         fp = tensordict.get(("followers", "position"))
         position = torch.cat((lp, fp), dim=-2)
@@ -932,9 +972,25 @@ class ClassicalController(TensorDictModuleBase):
         )[..., 0]
         obstacles = self.obstacles(position.shape[0], position)
         frac = tensordict.get(("followers", "observation"))[..., PARENT_TURN_INDEX]
-        parent_turn = frac * self.parent_turn_limit.to(frac)
-        last_leader_turn = parent_turn[:, self._leader_child : self._leader_child + 1]
-        return position, heading, speed, obstacles, parent_turn, last_leader_turn
+        if self._episode_trees is None:
+            parent_turn = frac * self.parent_turn_limit.to(frac)
+            last_leader_turn = parent_turn[:, self._leader_child : self._leader_child + 1]
+            parents = turn_cap = None
+        else:
+            tree = self._episode_trees()  # (B,) which tree each env's episode uses
+            parent_turn = frac * self.tree_parent_turn_limit[tree].to(frac)
+            last_leader_turn = parent_turn.gather(1, self.tree_leader_child[tree])
+            parents, turn_cap = self.tree_parent[tree], self.tree_turn_cap[tree]
+        return (
+            position,
+            heading,
+            speed,
+            obstacles,
+            parent_turn,
+            last_leader_turn,
+            parents,
+            turn_cap,
+        )
 
     def follower_actions(
         self, tensordict: TensorDictBase, state=None, envs: torch.Tensor | None = None
@@ -946,16 +1002,16 @@ class ClassicalController(TensorDictModuleBase):
         state = state if state is not None else self._state(tensordict)
         slot = tensordict.get(("followers", "slot"))
         if envs is not None:
-            state = tuple(s[envs] for s in state)
+            state = tuple(None if s is None else s[envs] for s in state)
             slot = slot[envs]
-        position, heading, speed, obstacles, parent_turn, last_leader_turn = state
+        position, heading, speed, obstacles, parent_turn, last_leader_turn, parents, cap = state
         if self.turn_feedforward == "leader":
             lim = self.leader_turn_limit
             parent_turn = last_leader_turn.clamp(-lim, lim).expand_as(parent_turn)
         elif self.turn_feedforward == "none":
             parent_turn = torch.zeros_like(parent_turn)
         omega, accel = self.follower_controls(
-            position, heading, speed, slot, parent_turn, obstacles
+            position, heading, speed, slot, parent_turn, obstacles, parents, cap
         )
         return torch.stack(
             (omega / cfg.follower_max_turn_rate, accel / cfg.follower_max_accel), dim=-1
@@ -963,7 +1019,7 @@ class ClassicalController(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = self._state(tensordict)
-        position, heading, _, obstacles, _, last_leader_turn = state
+        position, heading, _, obstacles, _, last_leader_turn, _, _ = state
         omega_l = self.leader_turn_rate(
             position[:, :1], heading[:, :1], obstacles, last_leader_turn
         )

@@ -216,6 +216,16 @@ class FormationEnv(EnvBase):
         tree's."""
         return self._parent.clone()
 
+    @property
+    def trees(self) -> list[Formation]:
+        """The formation, then the ``mix`` formations: what :meth:`episode_trees` indexes."""
+        return list(self._trees)
+
+    def episode_trees(self) -> torch.Tensor:
+        """Which tree each env's current episode uses, ``(B,)`` indices into :attr:`trees` (0:
+        the formation; always 0 without ``mix``)."""
+        return self._tree.clone()
+
     def _parents(self, envs: torch.Tensor | None = None) -> torch.Tensor | None:
         """Each follower's parent in the current episodes, ``(B, N)`` vehicle indices (of the
         envs ``envs`` only, if given); None without mix formations (the formation's, in every
@@ -258,6 +268,7 @@ class FormationEnv(EnvBase):
         self.initial_distance = torch.linalg.vector_norm(target - self.starts[0])
         self.parent_index = self.formation.parent_index.to(dev)
         self._parent = self.parent_index.expand(self.num_envs, -1)  # (B, N), mixes only
+        self._tree = torch.zeros(self.num_envs, dtype=torch.long, device=dev)  # (B,) into _trees
         self.slot_distance = self.formation.distances.to(dev)
         self.slot_bearing = self.formation.bearings.to(dev)
         self.half_width = torch.tensor(self.formation.half_width(), device=dev)
@@ -351,6 +362,8 @@ class FormationEnv(EnvBase):
             parents = self._tree_parent[pick]
             self._parent = self._parent.clone()
             self._parent[mask] = parents
+            self._tree = self._tree.clone()
+            self._tree[mask] = pick
         distance = distance * scale  # (k, N)
         offsets = self._offsets(distance, bearing + jitter, parents)
         crowded = _closest_gap(offsets) < self._min_separation

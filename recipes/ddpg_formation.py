@@ -138,11 +138,6 @@ def check_config(cfg: DictConfig) -> None:
             "exploration.teacher_share_init > 0 needs loss.teacher_weight > 0: the teacher's "
             "actions are the labels that the teacher term computes"
         )
-    if cfg.loss.teacher_weight > 0 and cfg.env.mix_formations:
-        raise ValueError(
-            "loss.teacher_weight > 0 needs env.mix_formations=[]: the classical teacher follows "
-            "env.formation's tree (set loss.teacher_weight=0 to train on mix formations)"
-        )
 
 
 def run_dir(cfg: DictConfig) -> Path:

@@ -213,10 +213,6 @@ def test_smoke_train_checkpoint_resume_and_evaluate(tmp_path):
             "exploration.teacher_share_fraction=0",
             "exploration.teacher_share_fraction must lie in (0, 1]",
         ),
-        (
-            "env.mix_formations=[recipes/formations/chain-3.yaml]",
-            "loss.teacher_weight > 0 needs env.mix_formations=[]",
-        ),
     ],
 )
 def test_bad_config_fails_before_training(override, message, tmp_path):
@@ -341,6 +337,15 @@ def test_teacher_weight_adds_the_classical_followers_term(tmp_path):
     assert not any("loss/followers/teacher" in r for r in plain)
     actor = [r["loss/followers/actor"] for r in history if "loss/followers/actor" in r]
     assert actor != [r["loss/followers/actor"] for r in plain if "loss/followers/actor" in r]
+
+
+def test_mix_formations_train_with_the_teacher(tmp_path):
+    """env.mix_formations with the default teacher: the labels follow each episode's tree
+    (tests/test_teacher.py), so the run trains and logs the teacher term."""
+    out = tmp_path / "m"
+    run(*SHORT, f"output_dir={out}", "env.mix_formations=[recipes/formations/chain-3.yaml]")
+    history = torch.load(out / "checkpoint.pt", weights_only=True)["history"]
+    assert any(r.get("loss/followers/teacher", 0.0) > 0.0 for r in history)
 
 
 def test_teacher_share_executes_the_labels_while_it_lasts(tmp_path):

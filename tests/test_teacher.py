@@ -45,12 +45,30 @@ def test_labels_are_the_classical_followers_actions_across_partial_resets():
     assert partial > 0, "no partial reset happened: the test proves nothing about them"
 
 
-def test_an_env_with_mix_formations_is_refused():
-    """The classical controller follows the formation's tree; a mix env draws others."""
+def test_labels_follow_each_episodes_tree_in_a_mix_env():
+    """With mix formations, an env's label is what a controller of that episode's tree alone
+    would do there, across auto-resets that redraw the trees; the formation's controller would
+    label the chain's second follower otherwise (it follows f1, not the leader)."""
     chain = Formation([Follower("f1", "leader", 20.0, LEFT), Follower("f2", "f1", 20.0, RIGHT)])
-    base = FormationEnv("paper-3", num_envs=2, seed=0, mix=[chain])
-    with pytest.raises(ValueError, match="mix formations"):
-        ClassicalFollowerLabels(base)
+    base = FormationEnv("paper-3", num_envs=8, seed=0, mix=[chain], max_steps=40)
+    env = TransformedEnv(base, ClassicalFollowerLabels(base))
+    alone = [
+        ClassicalController(formation=tree, config=base.config, obstacles=lambda: base.obstacles)
+        for tree in base.trees
+    ]
+    gen = torch.Generator().manual_seed(0)
+    td = env.reset()
+    seen, differs = set(), False
+    for _ in range(60):
+        td.set(("leader", "action"), torch.rand(8, 1, 1, generator=gen) * 2 - 1)
+        td.set(("followers", "action"), torch.rand(8, 2, 2, generator=gen) * 2 - 1)
+        _, td = env.step_and_maybe_reset(td)
+        tree = base.episode_trees()
+        expected = torch.stack([c.follower_actions(td) for c in alone])  # (T, B, N, 2)
+        assert torch.equal(td[TEACHER_KEY], expected[tree, torch.arange(8)])
+        seen |= set(tree.tolist())
+        differs |= bool((expected[0] != expected[1])[tree == 1].any())
+    assert seen == {0, 1} and differs
 
 
 def _actions(batch: int = 400, followers: int = 2) -> TensorDict:

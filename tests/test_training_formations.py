@@ -489,6 +489,7 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
     env.reset()
     chained = env.episode_parents()[:, 1] == 1  # f2 follows f1
     assert torch.equal(env.episode_parents()[:, 0], torch.zeros(400, dtype=torch.long))
+    assert env.trees == [tree, chain] and torch.equal(env.episode_trees(), chained.long())
     assert 0.18 < float(chained.float().mean()) < 0.32
     # each episode starts in its own tree, shrunk, inside the map; the leader sees its radius
     cfg = env.config
@@ -503,6 +504,7 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
         td = env.rand_step(td)["next"]
     going = env.step_count > 0  # not reset in between
     chained = env.episode_parents()[:, 1] == 1
+    assert torch.equal(env.episode_trees(), chained.long())
     pos, heading = env.position, env.heading
     for envs, t in ((chained & going, chain), (~chained & going, tree)):
         torch.testing.assert_close(env.formation_slots()[envs], t.slots(pos, heading)[envs])
@@ -519,6 +521,7 @@ def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
     assert torch.equal(again.episode_parents(), first.episode_parents())
     plain = FormationEnv("paper-3", num_envs=4)
     assert torch.equal(plain.episode_parents(), torch.zeros(4, 2, dtype=torch.long))
+    assert torch.equal(plain.episode_trees(), torch.zeros(4, dtype=torch.long))
 
 
 def test_mix_formations_are_checked():
