@@ -134,6 +134,11 @@ class EnvConfig:
     rate times the slot offset (which a follower that knows its slot's distance and bearing can
     compute), so a follower need not infer from its parent's motion how fast its own slot moves
     [ours]."""
+    slot_velocity_swing_cap: float = 0.0
+    """With ``follower_sees_slot_velocity``: the part of the seen slot velocity that the
+    parent's turn gives (turn rate times slot distance) is clipped to ±this, m/s, as the
+    classical followers cap their feed-forward, so that a parent's one-step turn pulse does not
+    show as a fast slot; 0: not clipped [ours]."""
     follower_slot_clearance: float = 0.0
     """When > 0, a follower whose slot lies inside a sensed obstacle disc, or within
     ``vehicle_radius`` + this of its surface, tracks that slot pushed out of the disc to that
@@ -298,6 +303,7 @@ class EnvConfig:
             (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
             (self.follower_clearance_weight >= 0, "follower_clearance_weight must be >= 0"),
             (self.follower_slot_clearance >= 0, "follower_slot_clearance must be >= 0"),
+            (self.slot_velocity_swing_cap >= 0, "slot_velocity_swing_cap must be >= 0"),
             (self.follower_near_field_scale >= 0, "follower_near_field_scale must be >= 0"),
             (self.slot_error_wide_scale >= 0, "slot_error_wide_scale must be >= 0"),
             (

@@ -998,7 +998,12 @@ class FormationEnv(EnvBase):
             bearing = self._slot_bearing if envs is None else self._slot_bearing[envs]
             parent_turn = _of_parents(turn_rate, parents, idx)
             slot_velocity = _slot_velocity(
-                parent_heading, parent_speed, parent_turn, distance, bearing
+                parent_heading,
+                parent_speed,
+                parent_turn,
+                distance,
+                bearing,
+                swing_cap=cfg.slot_velocity_swing_cap,
             )
         follower_obs = follower_observation(
             tracked_vec,
@@ -1097,6 +1102,7 @@ def _slot_velocity(
     parent_turn_rate: torch.Tensor,
     distance: torch.Tensor,
     bearing: torch.Tensor,
+    swing_cap: float = 0.0,
 ) -> torch.Tensor:
     """The slots' velocity, ``(b, N, 2)`` world frame, m/s: the parent's velocity plus its turn
     rate times the slot offset turned by 90 degrees, the time derivative of
@@ -1105,8 +1111,11 @@ def _slot_velocity(
     Args:
         parent_heading (rad), parent_speed (m/s), parent_turn_rate (rad/s): ``(b, N)`` each
             follower's parent's; distance (m), bearing (rad): ``(b, N)`` its slot's.
+        swing_cap: > 0: the turn's part, ``parent_turn_rate * distance``, clipped to ±this, m/s.
     """
     swing = parent_turn_rate * distance  # m/s across the offset
+    if swing_cap > 0:
+        swing = swing.clamp(-swing_cap, swing_cap)
     angle = parent_heading + bearing
     return torch.stack(
         (

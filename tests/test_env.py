@@ -323,6 +323,40 @@ def test_follower_slot_velocity_is_the_slots_motion_relative_to_the_follower():
     assert after_td["followers", "observation"].shape[-1] == obs.shape[-1]
 
 
+def test_slot_velocity_swing_cap_clips_only_the_turns_part_of_the_seen_slot_velocity():
+    """With the cap the seen slot velocity is the parent's velocity plus its turn's part clipped
+    to +-cap (m/s); the slots' true motion (env.slot_velocity) is unchanged."""
+    kwargs = dict(num_envs=3, seed=4, follower_sees_slot_velocity=True)
+    envs = [FormationEnv("paper-9", **kwargs, slot_velocity_swing_cap=c) for c in (0.0, 1.0)]
+    turns = torch.tensor([0.3, -0.2, 0.25, 0.0, -0.3, 0.15, 0.2, -0.1])
+    out = []
+    for env in envs:
+        td = env.reset()
+        action = act(env, 0.5, torch.stack((turns, torch.zeros(8)), -1))
+        out.append(env.step(td.update(action))["next"])
+    free, capped = envs
+    assert torch.equal(free.slot_velocity(), capped.slot_velocity())
+    parent = torch.cat((free.heading[:, :1], free.heading[:, 1:]), 1)[:, free.parent_index]
+    parent_speed = torch.cat((free.speed[:, :1], free.speed[:, 1:]), 1)[:, free.parent_index]
+    direction = torch.stack((torch.cos(parent), torch.sin(parent)), -1)
+    swing = free.slot_velocity() - parent_speed.unsqueeze(-1) * direction  # (B, N, 2) m/s
+    size = swing.norm(dim=-1, keepdim=True)
+    assert float(size.max()) > 1.5  # some slots swing faster than the cap
+    expected = parent_speed.unsqueeze(-1) * direction + swing * (1.0 / size.clamp_min(1.0))
+    heading, speed = free.heading[:, 1:], free.speed[:, 1:]
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    rel = expected - speed.unsqueeze(-1) * torch.stack((cos, sin), -1)
+    seen = torch.stack(
+        (rel[..., 0] * cos + rel[..., 1] * sin, -rel[..., 0] * sin + rel[..., 1] * cos), -1
+    )
+    vmax = capped.config.follower_max_speed
+    obs_c, obs_f = out[1]["followers", "observation"], out[0]["followers", "observation"]
+    assert torch.allclose(obs_c[..., -2:], seen / vmax, atol=1e-5)
+    assert torch.equal(obs_c[..., :-2], obs_f[..., :-2])
+    with pytest.raises(ValueError, match="slot_velocity_swing_cap must be >= 0"):
+        EnvConfig(slot_velocity_swing_cap=-1.0)
+
+
 def _turn_rates(env, command):
     """Each follower's turn rate over one step from the start at +command, rad/s ``(B, N)``."""
     nxt = env.step(env.reset().update(act(env, 0.0, [command, 0.0])))["next"]
