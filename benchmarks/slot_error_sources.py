@@ -40,6 +40,7 @@ from formation.config import EnvConfig  # noqa: E402
 from formation.env import FormationEnv  # noqa: E402
 from formation.evaluate import resolve_policy  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
+from formation.observations import obstacle_offsets  # noqa: E402
 
 SITUATIONS = (
     "slot in an obstacle",
@@ -52,8 +53,7 @@ SITUATIONS = (
 def surface_gap(points: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
     """``(B, N)`` distance from each point ``(B, N, 2)`` to the nearest disc surface of its
     env's ``obstacles`` ``(B, M, 3)`` (x, y, radius), m; negative inside a disc."""
-    centre, radius = obstacles[:, None, :, :2], obstacles[:, None, :, 2]
-    return (torch.linalg.vector_norm(points[:, :, None] - centre, dim=-1) - radius).amin(-1)
+    return (obstacle_offsets(points, obstacles).distance - obstacles[:, None, :, 2]).amin(-1)
 
 
 def error_sources(

@@ -671,18 +671,11 @@ class ClassicalController(TensorDictModuleBase):
         self.parent_turn_speed = float(parent_turn_speed)
         self.register_buffer("target", torch.tensor(cfg.target, dtype=torch.float32))
         # Per tree (T = 1, or the env's formation then its mix formations), (T, N): each
-        # follower's parent, turn-rate cap and its parent's turn-rate limit; (T,) a follower of
-        # the leader, whose observation carries the leader's last turn rate.
+        # follower's parent and its turn-rate cap.
         self.register_buffer("tree_parent", torch.stack([t.parent_index for t in trees]))
         self.register_buffer(
             "tree_turn_cap", torch.stack([self._subtree_turn_caps(t) for t in trees])
         )
-        limits = torch.tensor([cfg.leader_max_turn_rate, cfg.follower_max_turn_rate])
-        self.register_buffer("tree_parent_turn_limit", limits[(self.tree_parent > 0).long()])
-        self.register_buffer(
-            "tree_leader_child", (self.tree_parent == 0).int().argmax(-1, keepdim=True)
-        )
-        self._leader_child = int(self.tree_leader_child[0, 0])
         if env is not None:
             self.to(env.device)
 
@@ -695,11 +688,6 @@ class ClassicalController(TensorDictModuleBase):
     def follower_turn_cap(self) -> torch.Tensor:
         """``(N,)`` the formation's followers' turn-rate caps, rad/s."""
         return self.tree_turn_cap[0]
-
-    @property
-    def parent_turn_limit(self) -> torch.Tensor:
-        """``(N,)`` each follower's parent's turn-rate limit in the formation, rad/s."""
-        return self.tree_parent_turn_limit[0]
 
     def _subtree_turn_caps(self, tree: Formation) -> torch.Tensor:
         """``(N,)`` every follower's turn-rate cap in ``tree``, rad/s: ``parent_turn_speed`` over
@@ -820,15 +808,9 @@ class ClassicalController(TensorDictModuleBase):
         cfg = self.config
         own_pos, own_heading, own_speed = position[:, 1:], heading[:, 1:], speed[:, 1:]
         if parents is None:
-            idx = self.parent_index
-            parent_pos, parent_heading, parent_speed = (
-                position[:, idx],
-                heading[:, idx],
-                speed[:, idx],
-            )
-        else:
-            parent_pos = position.gather(1, parents.unsqueeze(-1).expand(-1, -1, 2))
-            parent_heading, parent_speed = heading.gather(1, parents), speed.gather(1, parents)
+            parents = self.parent_index.expand(position.shape[0], -1)
+        parent_pos = position.gather(1, parents.unsqueeze(-1).expand(-1, -1, 2))
+        parent_heading, parent_speed = heading.gather(1, parents), speed.gather(1, parents)
         # The parent's turn rate, capped so that its rotation moves the slot at most
         # max_feedforward_speed (a chattering parent must not shake its children).
         offset = slot - parent_pos
@@ -959,8 +941,8 @@ class ClassicalController(TensorDictModuleBase):
     def _state(self, tensordict: TensorDictBase):
         """``(position (B, n, 2), heading (B, n), speed (B, n), obstacles (B, M, 3), parent_turn
         (B, N), last_leader_turn (B, 1), parents (B, N), turn_cap (B, N))`` from an env's output:
-        every vehicle, the leader first, world frame, m, rad, m/s, rad/s; ``parents`` and
-        ``turn_cap`` are each episode's tree's, or None when every env has the formation's."""
+        every vehicle, the leader first, world frame, m, rad, m/s, rad/s; ``parents`` (vehicle
+        indices) and ``turn_cap`` are each env's episode's tree's."""
         lp = tensordict.get(("leader", "position"))
         fp = tensordict.get(("followers", "position"))
         position = torch.cat((lp, fp), dim=-2)
@@ -973,14 +955,16 @@ class ClassicalController(TensorDictModuleBase):
         obstacles = self.obstacles(position.shape[0], position)
         frac = tensordict.get(("followers", "observation"))[..., PARENT_TURN_INDEX]
         if self._episode_trees is None:
-            parent_turn = frac * self.parent_turn_limit.to(frac)
-            last_leader_turn = parent_turn[:, self._leader_child : self._leader_child + 1]
-            parents = turn_cap = None
+            tree = torch.zeros(position.shape[0], dtype=torch.long, device=position.device)
         else:
             tree = self._episode_trees()  # (B,) which tree each env's episode uses
-            parent_turn = frac * self.tree_parent_turn_limit[tree].to(frac)
-            last_leader_turn = parent_turn.gather(1, self.tree_leader_child[tree])
-            parents, turn_cap = self.tree_parent[tree], self.tree_turn_cap[tree]
+        parents, turn_cap = self.tree_parent[tree], self.tree_turn_cap[tree]  # (B, N)
+        cfg = self.config
+        by_leader = parents == 0
+        limit = torch.where(by_leader, cfg.leader_max_turn_rate, cfg.follower_max_turn_rate)
+        parent_turn = frac * limit.to(frac)
+        # A follower of the leader: its observation carries the leader's last turn rate.
+        last_leader_turn = parent_turn.gather(1, by_leader.int().argmax(-1, keepdim=True))
         return (
             position,
             heading,
@@ -1002,7 +986,7 @@ class ClassicalController(TensorDictModuleBase):
         state = state if state is not None else self._state(tensordict)
         slot = tensordict.get(("followers", "slot"))
         if envs is not None:
-            state = tuple(None if s is None else s[envs] for s in state)
+            state = tuple(s[envs] for s in state)
             slot = slot[envs]
         position, heading, speed, obstacles, parent_turn, last_leader_turn, parents, cap = state
         if self.turn_feedforward == "leader":
