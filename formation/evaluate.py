@@ -57,7 +57,15 @@ from formation.events import Event
 from formation.shield import check_shield_options, shielded
 from formation.tree import PRESETS, Formation, FormationError, as_formation
 
-__all__ = ["evaluate", "to_markdown", "resolve_policy", "LeaderSwap", "END_KINDS", "main"]
+__all__ = [
+    "evaluate",
+    "to_markdown",
+    "resolve_policy",
+    "LeaderSwap",
+    "END_KINDS",
+    "parse_env_overrides",
+    "main",
+]
 
 END_KINDS = {
     "goal": Event.GOAL,
@@ -515,6 +523,29 @@ def to_markdown(results: Sequence[Mapping]) -> str:
 
 
 # ---------------------------------------------------------------------------------- CLI
+def parse_env_overrides(items: Sequence[str]) -> dict:
+    """``["KEY=VALUE", ...]`` as a mapping of :class:`~formation.config.EnvConfig` fields, each
+    VALUE read as YAML (``0``, ``2.5``, ``true``, ``[0, 100]``). Raises ``ValueError`` naming an
+    item without ``=``, with an empty key, a key given twice or a VALUE that is not YAML; the
+    keys and the types are checked by :meth:`~formation.config.EnvConfig.replace`."""
+    import yaml
+
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"{item!r} is not KEY=VALUE")
+        if key in out:
+            raise ValueError(f"{key!r} is given twice")
+        try:
+            out[key] = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            problem = getattr(err, "problem", None) or str(err)
+            raise ValueError(f"{item!r}: the value is not YAML ({problem})") from None
+    return out
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m formation.evaluate",
@@ -546,6 +577,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bank-offset", type=int, default=0)
     p.add_argument("--settle-time", type=float, default=20.0, help="s")
     p.add_argument("--max-steps", type=int, default=None, help="override the episode limit")
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an EnvConfig field of the evaluation env, on top of the checkpoint's (VALUE is "
+        "read as YAML); repeatable, e.g. --env min_obstacles=0 --env max_obstacles=0 for "
+        "layouts without discs. The training-only randomisation stays off",
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--out", type=Path, help="write the results as JSON (a list, one entry per formation)"
@@ -607,6 +647,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--checkpoint {args.checkpoint}: {err}")
     if args.max_steps is not None:
         config = config.replace(max_steps=args.max_steps)
+    try:
+        config = config.replace(**parse_env_overrides(args.env))
+    except (TypeError, ValueError) as err:
+        parser.error(f"--env: {err}")
 
     results = []
     for label, tree in formations:

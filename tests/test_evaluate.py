@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from formation import EnvConfig, Formation, FormationEnv
-from formation.evaluate import END_KINDS, evaluate, main, resolve_policy, to_markdown
+from formation.evaluate import (
+    END_KINDS,
+    evaluate,
+    main,
+    parse_env_overrides,
+    resolve_policy,
+    to_markdown,
+)
 
 torch.set_num_threads(1)
 
@@ -346,3 +353,43 @@ def test_cli_shield(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*args, "--shield-margin", "2"])
     assert "--shield-margin without --shield" in capsys.readouterr().err
+
+
+def test_parse_env_overrides_reads_yaml_values_and_names_bad_items():
+    parsed = parse_env_overrides(["min_obstacles=0", "slot_error_scale=2.5", "target=[0, 90]"])
+    assert parsed == {"min_obstacles": 0, "slot_error_scale": 2.5, "target": [0, 90]}
+    assert parse_env_overrides(["follower_sees_slot_velocity=true"]) == {
+        "follower_sees_slot_velocity": True
+    }
+    for items, message in [
+        (["min_obstacles"], "'min_obstacles' is not KEY=VALUE"),
+        (["=3"], "'=3' is not KEY=VALUE"),
+        (["dt=0.5", "dt=0.25"], "'dt' is given twice"),
+        (["target=[0, 90"], "the value is not YAML"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            parse_env_overrides(items)
+
+
+def test_cli_env_overrides(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    args = ["--policy", "classical", "--formation", "paper-3", "--num-layouts", "3"]
+    empty = ["--env", "min_obstacles=0", "--env", "max_obstacles=0"]
+    assert main([*args, *empty, "--env", "max_steps=30", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())[0]
+    assert result["max_steps"] == 30
+    # the same episodes as the API on layouts without discs
+    same = evaluate(
+        "classical", "paper-3", config=EnvConfig(max_steps=30), num_layouts=3, layouts=[]
+    )
+    assert result["formation_error"] == same["formation_error"]
+    capsys.readouterr()
+    for flag, message in [
+        ("min_obstacle=0", "unknown EnvConfig key(s) ['min_obstacle']"),
+        ("min_obstacles=many", "EnvConfig.min_obstacles must be an integer, got 'many'"),
+        ("max_steps", "--env: 'max_steps' is not KEY=VALUE"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            main([*args, "--env", flag])
+        assert err.value.code == 2
+        assert message in capsys.readouterr().err
