@@ -20,7 +20,10 @@ Prints, per formation, the leader's mean ``|omega_t - omega_{t-1}|`` over the sa
 and, per situation, the share of the settled samples, their mean error (m)
 and their share of the settled error; the first line, the mean over all samples (m), which
 weighs long episodes more than the evaluation's settled error (a mean of per-episode means)
-does. ``--out`` also writes them as JSON. A diagnostic, not a test.
+does. ``--out`` also writes them as JSON; ``--env KEY=VALUE`` (repeatable) sets an
+:class:`~formation.config.EnvConfig` field of the evaluation env, as in ``python -m
+formation.evaluate`` (``--env min_obstacles=0 --env max_obstacles=0``: layouts without discs).
+A diagnostic, not a test.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 from formation.config import EnvConfig  # noqa: E402
 from formation.env import FormationEnv  # noqa: E402
-from formation.evaluate import resolve_policy  # noqa: E402
+from formation.evaluate import parse_env_overrides, resolve_policy  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
 from formation.observations import obstacle_offsets  # noqa: E402
 
@@ -131,6 +134,9 @@ def main(argv=None) -> int:
     p.add_argument("--window", type=int, default=10, help="steps a parent's turn counts")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", type=Path)
+    p.add_argument(
+        "--env", action="append", default=[], metavar="KEY=VALUE", help="an EnvConfig field"
+    )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -139,6 +145,10 @@ def main(argv=None) -> int:
     if min(args.near, args.jerk) <= 0 or args.window < 1 or args.num_layouts < 1:
         p.error("--near and --jerk must be > 0, --window and --num-layouts >= 1")
     config = EnvConfig.from_dict(load_checkpoint(args.checkpoint)["env_config"]).evaluation()
+    try:
+        config = config.replace(**parse_env_overrides(args.env))
+    except (TypeError, ValueError) as err:
+        p.error(f"--env: {err}")
     spec = str(args.checkpoint)
     if args.policy == "classical":
         config, spec = config.full_leader_steering(), "classical"

@@ -41,3 +41,38 @@ def test_slot_error_sources_in_the_open():
     parts = sources.error_sources(resolve_policy("classical", env), env)
     assert parts["slot in an obstacle"]["samples"] == parts["near an obstacle"]["samples"] == 0
     assert parts["open, parent steady"]["samples"] > 0
+
+
+def test_slot_error_sources_cli_env_overrides(tmp_path, capsys):
+    import dataclasses
+    import json
+
+    import torch
+
+    from formation import EnvConfig
+    from formation.models import CHECKPOINT_FORMAT, GROUPS, NetworkConfig, make_policy
+
+    net = NetworkConfig(num_cells=8, depth=1)
+    policy = make_policy(FormationEnv("paper-3", num_envs=1), net)
+    ckpt = tmp_path / "run.pt"  # the classical rows use only the checkpoint's env config
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "actors": {g: a.state_dict() for g, a in zip(GROUPS, policy, strict=True)},
+            "network": dataclasses.asdict(net),
+            "env_config": EnvConfig(max_steps=45).to_dict(),
+        },
+        ckpt,
+    )
+    sources, out = _load("slot_error_sources"), tmp_path / "s.json"
+    args = ["--checkpoint", str(ckpt), "--policy", "classical", "--formations", "paper-3"]
+    empty = ["--env", "min_obstacles=0", "--env", "max_obstacles=0", "--num-layouts", "2"]
+    assert sources.main([*args, *empty, "--out", str(out)]) == 0
+    parts = json.loads(out.read_text())[0]["sources"]
+    assert parts["slot in an obstacle"]["samples"] == parts["near an obstacle"]["samples"] == 0
+    assert parts["open, parent steady"]["samples"] + parts["after a parent's turn"]["samples"] > 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        sources.main([*args, "--env", "max_obstacle=0"])
+    assert err.value.code == 2
+    assert "--env: unknown EnvConfig key(s) ['max_obstacle']" in capsys.readouterr().err
