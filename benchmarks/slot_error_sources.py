@@ -16,14 +16,16 @@ first match wins:
   ``--jerk`` rad/s from one step to the next within the last ``--window`` steps;
 - ``open, parent steady``: the rest.
 
-Prints, per formation, the leader's mean ``|omega_t - omega_{t-1}|`` over the same steps (rad/s)
-and, per situation, the share of the settled samples, their mean error (m)
-and their share of the settled error; the first line, the mean over all samples (m), which
-weighs long episodes more than the evaluation's settled error (a mean of per-episode means)
-does. ``--out`` also writes them as JSON; ``--env KEY=VALUE`` (repeatable) sets an
-:class:`~formation.config.EnvConfig` field of the evaluation env, as in ``python -m
-formation.evaluate`` (``--env min_obstacles=0 --env max_obstacles=0``: layouts without discs).
-A diagnostic, not a test.
+Prints, per formation, a first line with the mean over all settled samples (m, which weighs
+long episodes more than the evaluation's settled error, a mean of per-episode means), the
+leader's mean ``|omega_t - omega_{t-1}|`` over the same steps (rad/s), the settled error as a
+share of d (as :func:`~formation.evaluate.evaluate` reports it) and its floor, the part no
+follower could avoid on these slot paths (the settled mean of how deep its slot lies inside a
+disc grown by the vehicle radius, / d); then, per situation, the share of the settled samples,
+their mean error (m) and their share of the settled error. ``--out`` also writes them as
+JSON; ``--env KEY=VALUE`` (repeatable) sets an :class:`~formation.config.EnvConfig` field of
+the evaluation env, as in ``python -m formation.evaluate`` (``--env min_obstacles=0 --env
+max_obstacles=0``: layouts without discs). A diagnostic, not a test.
 """
 
 from __future__ import annotations
@@ -75,7 +77,12 @@ def error_sources(
         ``{situation: {"samples": count, "error_sum_m": sum of the errors, m}}`` over every
         (step after ``settle_time``, running episode, follower), and under ``"leader"``
         ``{"steps": count, "turn_change_sum": sum of |omega_t - omega_{t-1}|, rad/s}`` over
-        the same (step, running episode) pairs.
+        the same (step, running episode) pairs. Under ``"floor"``, averaged over (episode,
+        follower) as :func:`~formation.evaluate.evaluate` averages the settled error:
+        ``{"settled_rel": the settled error / d, "floor_rel": the settled mean of how deep the
+        follower's slot lies inside a disc grown by the vehicle radius, / d}``: a follower
+        whose slot is that deep in a disc is at least that far from it, so ``floor_rel`` is
+        the part of ``settled_rel`` that no follower could avoid on these slot paths.
     """
     cfg = env.config
     parent = env.parent_index  # (N,) vehicle index of each follower's parent
@@ -85,6 +92,9 @@ def error_sources(
     finished = torch.zeros(b, dtype=torch.bool)
     sums = {s: [0, 0.0] for s in SITUATIONS}
     leader = [0, 0.0]
+    steps = torch.zeros(b, 1)  # settled steps of each episode
+    error_sum = torch.zeros(b, n - 1)  # m, per (episode, follower)
+    depth_sum = torch.zeros(b, n - 1)  # m
     td = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         last_turn = env.turn_rate.clone()
@@ -105,6 +115,12 @@ def error_sources(
                     ~close & turned,
                     ~close & ~turned,
                 )
+                slots, discs = nxt["followers", "slot"], env.obstacles  # (B, N, 2), (B, M, 3)
+                grown = discs[:, None, :, 2] + cfg.vehicle_radius
+                depth = (grown - obstacle_offsets(slots, discs).distance).clamp_min(0).amax(-1)
+                steps += running[:, :1]
+                error_sum += error * running
+                depth_sum += depth * running
                 leader[0] += int((~finished).sum())
                 leader[1] += float(change[~finished, 0].sum())
                 for situation, mask in zip(SITUATIONS, masks, strict=True):
@@ -117,6 +133,12 @@ def error_sources(
             td = nxt
     out = {s: {"samples": c, "error_sum_m": e} for s, (c, e) in sums.items()}
     out["leader"] = {"steps": leader[0], "turn_change_sum": leader[1]}
+    d = torch.tensor([f.distance for f in env.formation.followers])
+    settled = steps[:, 0] > 0
+    out["floor"] = {
+        "settled_rel": float((error_sum[settled] / steps[settled] / d).mean()),
+        "floor_rel": float((depth_sum[settled] / steps[settled] / d).mean()),
+    }
     return out
 
 
@@ -167,9 +189,12 @@ def main(argv=None) -> int:
         samples = sum(v["samples"] for v in parts)
         total = sum(v["error_sum_m"] for v in parts)
         lead = sources["leader"]
+        floor = sources["floor"]
         print(
             f"{args.policy} {name}: settled slot error {total / max(samples, 1):.3f} m, the"
-            f" leader's mean |dw| {lead['turn_change_sum'] / max(lead['steps'], 1):.4f} rad/s"
+            f" leader's mean |dw| {lead['turn_change_sum'] / max(lead['steps'], 1):.4f} rad/s;"
+            f" {100 * floor['settled_rel']:.1f} % of d, of which slots in discs"
+            f" {100 * floor['floor_rel']:.2f} %"
         )
         for situation in SITUATIONS:
             v = sources[situation]

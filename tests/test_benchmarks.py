@@ -32,6 +32,9 @@ def test_slot_error_sources_add_up_to_the_settled_error():
     assert samples == 2 * (steps - round(20.0 / env.config.dt) + 1)
     assert parts["leader"]["steps"] == samples // 2 and parts["leader"]["turn_change_sum"] >= 0
     assert total / samples == pytest.approx(settled, rel=1e-5)
+    rel = result["formation_error"]["overall"]["settled_rel"]
+    assert parts["floor"]["settled_rel"] == pytest.approx(rel, rel=1e-5)
+    assert 0.0 <= parts["floor"]["floor_rel"] <= parts["floor"]["settled_rel"]
     assert parts["slot in an obstacle"]["samples"] + parts["near an obstacle"]["samples"] > 0
 
 
@@ -76,3 +79,30 @@ def test_slot_error_sources_cli_env_overrides(tmp_path, capsys):
         sources.main([*args, "--env", "max_obstacle=0"])
     assert err.value.code == 2
     assert "--env: unknown EnvConfig key(s) ['max_obstacle']" in capsys.readouterr().err
+
+
+def test_slot_error_sources_floor_counts_a_slot_inside_a_disc():
+    import math
+
+    import torch
+
+    sources = _load("slot_error_sources")
+
+    def straight(td):  # every vehicle keeps its heading (north) and speed
+        b, n = td.batch_size[0], td["followers", "position"].shape[-2]
+        td.set(("leader", "action"), torch.zeros(b, 1, 1))
+        td.set(("followers", "action"), torch.zeros(b, n, 2))
+        return td
+
+    # paper-3 heading north from (-200, -200): the Left follower's slot runs up the line
+    # x = -200 - 20 sin(pi/4), the follower itself (started shrunk) up x = -200 - 10; a disc of
+    # 3 m centred 2.5 m outside the slot's line, 300 m ahead, takes the slot 1.5 m deep (the
+    # vehicle radius included) and stays 6.6 m from the follower
+    x = -200.0 - 20.0 * math.sin(math.pi / 4) - 2.5
+    runs = {}
+    for name, discs in (("disc", [(x, 100.0, 3.0)]), ("open", [])):
+        env = FormationEnv("paper-3", num_envs=1, obstacles=discs)
+        runs[name] = sources.error_sources(straight, env)["floor"]
+    assert runs["open"]["floor_rel"] == 0.0
+    assert 0.0 < runs["disc"]["floor_rel"] < runs["disc"]["settled_rel"]
+    assert runs["disc"]["settled_rel"] == pytest.approx(runs["open"]["settled_rel"], rel=1e-6)
