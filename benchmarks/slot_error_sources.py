@@ -107,7 +107,8 @@ def error_sources(
                 error = nxt["followers", "slot_error"][..., 0]  # (B, N), m
                 running = (~finished).unsqueeze(-1).expand_as(error)
                 close = surface_gap(env.position[:, 1:], env.obstacles) < near
-                slot_blocked = surface_gap(nxt["followers", "slot"], env.obstacles) < slot_near
+                slot_gap = surface_gap(nxt["followers", "slot"], env.obstacles)  # (B, N), m
+                slot_blocked = slot_gap < slot_near
                 turned = since_jerk[:, parent] < window
                 masks = (
                     close & slot_blocked,
@@ -115,9 +116,7 @@ def error_sources(
                     ~close & turned,
                     ~close & ~turned,
                 )
-                slots, discs = nxt["followers", "slot"], env.obstacles  # (B, N, 2), (B, M, 3)
-                grown = discs[:, None, :, 2] + cfg.vehicle_radius
-                depth = (grown - obstacle_offsets(slots, discs).distance).clamp_min(0).amax(-1)
+                depth = (cfg.vehicle_radius - slot_gap).clamp_min(0)  # into the grown disc, m
                 steps += running[:, :1]
                 error_sum += error * running
                 depth_sum += depth * running

@@ -645,10 +645,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = _checkpoint_env_config(spec) or EnvConfig()
     except (ValueError, RuntimeError) as err:
         parser.error(f"--checkpoint {args.checkpoint}: {err}")
-    if args.max_steps is not None:
-        config = config.replace(max_steps=args.max_steps)
     try:
-        config = config.replace(**parse_env_overrides(args.env))
+        overrides = parse_env_overrides(args.env)
+    except ValueError as err:
+        parser.error(f"--env: {err}")
+    if args.max_steps is not None:
+        if "max_steps" in overrides:
+            parser.error("--max-steps and --env max_steps=... both given")
+        overrides["max_steps"] = args.max_steps
+    try:
+        config = config.replace(**overrides)
     except (TypeError, ValueError) as err:
         parser.error(f"--env: {err}")
 

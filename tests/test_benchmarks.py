@@ -46,27 +46,13 @@ def test_slot_error_sources_in_the_open():
     assert parts["open, parent steady"]["samples"] > 0
 
 
-def test_slot_error_sources_cli_env_overrides(tmp_path, capsys):
-    import dataclasses
+def test_slot_error_sources_cli_env_overrides(tmp_path, capsys, tiny_checkpoint):
     import json
 
-    import torch
-
     from formation import EnvConfig
-    from formation.models import CHECKPOINT_FORMAT, GROUPS, NetworkConfig, make_policy
 
-    net = NetworkConfig(num_cells=8, depth=1)
-    policy = make_policy(FormationEnv("paper-3", num_envs=1), net)
-    ckpt = tmp_path / "run.pt"  # the classical rows use only the checkpoint's env config
-    torch.save(
-        {
-            "format": CHECKPOINT_FORMAT,
-            "actors": {g: a.state_dict() for g, a in zip(GROUPS, policy, strict=True)},
-            "network": dataclasses.asdict(net),
-            "env_config": EnvConfig(max_steps=45).to_dict(),
-        },
-        ckpt,
-    )
+    # the classical rows use only the checkpoint's env config
+    ckpt = tiny_checkpoint(env_config=EnvConfig(max_steps=45))
     sources, out = _load("slot_error_sources"), tmp_path / "s.json"
     args = ["--checkpoint", str(ckpt), "--policy", "classical", "--formations", "paper-3"]
     empty = ["--env", "min_obstacles=0", "--env", "max_obstacles=0", "--num-layouts", "2"]

@@ -3,7 +3,6 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -197,25 +196,14 @@ def test_resolve_policy(tmp_path):
         resolve_policy("clasical", env)
 
 
-def _save_checkpoint(path: Path, fmt: str | None = None) -> Path:
-    from formation.models import CHECKPOINT_FORMAT, GROUPS, NetworkConfig, make_policy
-
-    net = NetworkConfig(num_cells=16, depth=1)
-    policy = make_policy(FormationEnv("paper-3", num_envs=1), net)
-    actors = {g: actor.state_dict() for g, actor in zip(GROUPS, policy, strict=True)}
-    ckpt = {"format": fmt or CHECKPOINT_FORMAT, "actors": actors, "network": asdict(net)}
-    torch.save(ckpt, path)
-    return path
-
-
-def test_checkpoint_of_another_format_is_refused(tmp_path):
-    old = _save_checkpoint(tmp_path / "old.pt", fmt="formation-ddpg/1")
+def test_checkpoint_of_another_format_is_refused(tiny_checkpoint):
+    old = tiny_checkpoint("old.pt", fmt="formation-ddpg/1")
     with pytest.raises(ValueError, match="checkpoint format 'formation-ddpg/1'.*retrain"):
         evaluate(str(old), "paper-3", num_layouts=1)
 
 
-def test_checkpoint_policy_runs_on_a_larger_formation(tmp_path):
-    ckpt = _save_checkpoint(tmp_path / "tiny.pt")
+def test_checkpoint_policy_runs_on_a_larger_formation(tiny_checkpoint):
+    ckpt = tiny_checkpoint()
     r = evaluate(str(ckpt), "paper-5", config=EnvConfig(max_steps=20), num_layouts=2)
     check_consistent(r)
     assert r["policy"] == "tiny" and r["num_vehicles"] == 5
@@ -327,13 +315,10 @@ def test_cli_leader_policy(tmp_path, capsys):
     assert "--leader-policy" in capsys.readouterr().err
 
 
-def test_a_loaded_checkpoint_is_evaluated_in_its_own_physics(tmp_path):
+def test_a_loaded_checkpoint_is_evaluated_in_its_own_physics(tiny_checkpoint):
     from formation.models import load_checkpoint
 
-    path = _save_checkpoint(tmp_path / "tiny.pt")
-    ckpt = torch.load(path, weights_only=True)
-    ckpt["env_config"] = EnvConfig(max_steps=20, leader_turn_speed_fraction=1.0).to_dict()
-    torch.save(ckpt, path)
+    path = tiny_checkpoint(env_config=EnvConfig(max_steps=20, leader_turn_speed_fraction=1.0))
     by_path = evaluate(str(path), "paper-5", num_layouts=2)
     loaded = evaluate(load_checkpoint(path), "paper-5", num_layouts=2, policy_name="tiny")
     assert by_path["max_steps"] == loaded["max_steps"] == 20
@@ -393,3 +378,6 @@ def test_cli_env_overrides(tmp_path, capsys):
             main([*args, "--env", flag])
         assert err.value.code == 2
         assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, "--max-steps", "20", "--env", "max_steps=30"])
+    assert "--max-steps and --env max_steps=... both given" in capsys.readouterr().err
