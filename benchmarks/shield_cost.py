@@ -1,18 +1,19 @@
-"""Cost and effect of the safety shield (:class:`formation.shield.SafetyShield`) on evaluation.
+"""Cost and effect of the safety shield (:class:`formation.control.shield.SafetyShield`) on
+evaluation.
 
     python benchmarks/shield_cost.py --checkpoint outputs/<run>/checkpoint.pt
     python benchmarks/shield_cost.py --policy classical --formations paper-9 --threads 1
     python benchmarks/shield_cost.py --checkpoint <run> --layouts validation \
         --formations recursive-27 --shield '{}' '{"horizon_steps": 2}' '{"margin": 0.0}'
 
-For each formation: one :func:`~formation.evaluate.evaluate` over ``--num-layouts`` layouts of
-the bank (or the validation layouts) without the shield and with each ``--shield`` option set
-(JSON; default: the shield's defaults), in the checkpoint's physics (the
-classical controller: SPEC.md's, or the checkpoint's with ``--checkpoint`` too, with its full
-leader steering as in the recipe's report). Prints the wall time (best of ``--repeats``), the
-success rate, how the episodes ended and the settled slot error per tree level; ``--out`` also
-writes them as JSON. Not a test; run it
-on an idle machine.
+For each formation: one :func:`~formation.evaluation.harness.evaluate` over ``--num-layouts``
+layouts of the bank (or the validation layouts) without the shield and with each ``--shield``
+option set (JSON of :class:`~formation.control.shield.SafetyShield`'s options; default: its
+defaults), in the checkpoint's physics (the classical controller: the defaults of
+``docs/task.md``, or the checkpoint's with ``--checkpoint`` too, with its full leader steering
+as in the recipe's report). Prints the wall time (best of ``--repeats``), the success rate, how
+the episodes ended and the settled slot error per tree level; ``--out`` also writes them as
+JSON. Not a test; run it on an idle machine.
 """
 
 from __future__ import annotations
@@ -30,12 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from formation.config import EnvConfig  # noqa: E402
-from formation.evaluate import evaluate  # noqa: E402
+from formation.evaluation.harness import evaluate  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--checkpoint", type=Path, help="a recipe checkpoint (its physics)")
     p.add_argument("--policy", choices=["checkpoint", "classical"], default="checkpoint")
     p.add_argument(

@@ -6,8 +6,8 @@
 Drives one episode per bank layout (``--num-layouts``) with the deterministic policy, in the
 checkpoint's evaluation physics (the classical controller: with the checkpoint's full leader
 steering, as in the recipe's report), and sorts every follower's slot error after the settling
-time (20 s, as the settled error of :func:`~formation.evaluate.evaluate`) into four situations,
-first match wins:
+time (20 s, as the settled error of :func:`~formation.evaluation.harness.evaluate`) into four
+situations, first match wins:
 
 - ``slot in an obstacle``: the follower is within ``--near`` m of a disc's surface and its slot
   within ``--slot-near`` m of one (or inside): no follower can hold that slot;
@@ -19,13 +19,14 @@ first match wins:
 Prints, per formation, a first line with the mean over all settled samples (m, which weighs
 long episodes more than the evaluation's settled error, a mean of per-episode means), the
 leader's mean ``|omega_t - omega_{t-1}|`` over the same steps (rad/s), the settled error as a
-share of d (as :func:`~formation.evaluate.evaluate` reports it) and its floor, the part no
-follower could avoid on these slot paths (the settled mean of how deep its slot lies inside a
-disc grown by the vehicle radius, / d); then, per situation, the share of the settled samples,
-their mean error (m) and their share of the settled error. ``--out`` also writes them as
-JSON; ``--env KEY=VALUE`` (repeatable) sets an :class:`~formation.config.EnvConfig` field of
-the evaluation env, as in ``python -m formation.evaluate`` (``--env min_obstacles=0 --env
-max_obstacles=0``: layouts without discs). A diagnostic, not a test.
+share of d (as :func:`~formation.evaluation.harness.evaluate` reports it) and its floor, the
+part no follower could avoid on these slot paths (the settled mean of how deep its slot lies
+inside a disc grown by the vehicle radius, / d); then, per situation, the share of the settled
+samples, their mean error (m) and their share of the settled error. ``--out`` also writes them as
+JSON; ``--env GROUP.KEY=VALUE`` (repeatable) sets an :class:`~formation.config.EnvConfig`
+field of the evaluation env, as in ``python -m formation.evaluate`` (``--env
+obstacles.min_obstacles=0 --env obstacles.max_obstacles=0``: layouts without discs). A
+diagnostic, not a test.
 """
 
 from __future__ import annotations
@@ -41,11 +42,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from formation.config import EnvConfig  # noqa: E402
-from formation.env import FormationEnv  # noqa: E402
-from formation.evaluate import parse_env_overrides, resolve_policy  # noqa: E402
-from formation.models import load_checkpoint  # noqa: E402
-from formation.observations import obstacle_offsets  # noqa: E402
+from formation.evaluation.cli import parse_env_overrides  # noqa: E402
+from formation.evaluation.policies import resolve_policy  # noqa: E402
+from formation.models import CheckpointError, checkpoint_env_config  # noqa: E402
+from formation.sim.env import FormationEnv  # noqa: E402
+from formation.sim.sensing import obstacle_offsets  # noqa: E402
 
 SITUATIONS = (
     "slot in an obstacle",
@@ -78,7 +79,8 @@ def error_sources(
         (step after ``settle_time``, running episode, follower), and under ``"leader"``
         ``{"steps": count, "turn_change_sum": sum of |omega_t - omega_{t-1}|, rad/s}`` over
         the same (step, running episode) pairs. Under ``"floor"``, averaged over (episode,
-        follower) as :func:`~formation.evaluate.evaluate` averages the settled error:
+        follower) as :func:`~formation.evaluation.harness.evaluate` averages the settled
+        error:
         ``{"settled_rel": the settled error / d, "floor_rel": the settled mean of how deep the
         follower's slot lies inside a disc grown by the vehicle radius, / d}``: a follower
         whose slot is that deep in a disc is at least that far from it, so ``floor_rel`` is
@@ -87,7 +89,7 @@ def error_sources(
     cfg = env.config
     parent = env.parent_index  # (N,) vehicle index of each follower's parent
     b, n = env.num_envs, env.num_vehicles
-    settle = round(settle_time / cfg.dt)
+    settle = round(settle_time / cfg.world.dt)
     since_jerk = torch.full((b, n), window, dtype=torch.int64)
     finished = torch.zeros(b, dtype=torch.bool)
     sums = {s: [0, 0.0] for s in SITUATIONS}
@@ -98,7 +100,7 @@ def error_sources(
     td = env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         last_turn = env.turn_rate.clone()
-        for step in range(cfg.max_steps):
+        for step in range(cfg.world.max_steps):
             nxt = env.step(policy(td))["next"]
             change = (env.turn_rate - last_turn).abs()  # (B, n), rad/s
             since_jerk = torch.where(change > jerk, 0, since_jerk + 1)
@@ -116,7 +118,9 @@ def error_sources(
                     ~close & turned,
                     ~close & ~turned,
                 )
-                depth = (cfg.vehicle_radius - slot_gap).clamp_min(0)  # into the grown disc, m
+                depth = (cfg.vehicles.vehicle_radius - slot_gap).clamp_min(
+                    0
+                )  # into the grown disc, m
                 steps += running[:, :1]
                 error_sum += error * running
                 depth_sum += depth * running
@@ -156,16 +160,24 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", type=Path)
     p.add_argument(
-        "--env", action="append", default=[], metavar="KEY=VALUE", help="an EnvConfig field"
+        "--env",
+        action="append",
+        default=[],
+        metavar="GROUP.KEY=VALUE",
+        help="an EnvConfig field, e.g. obstacles.min_obstacles=0",
     )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if not args.checkpoint.is_file():
-        p.error(f"no checkpoint at {args.checkpoint}")
     if min(args.near, args.jerk) <= 0 or args.window < 1 or args.num_layouts < 1:
         p.error("--near and --jerk must be > 0, --window and --num-layouts >= 1")
-    config = EnvConfig.from_dict(load_checkpoint(args.checkpoint)["env_config"]).evaluation()
+    try:
+        config = checkpoint_env_config(args.checkpoint)
+    except CheckpointError as err:
+        p.error(str(err))
+    if config is None:
+        p.error(f"checkpoint {args.checkpoint}: holds no env_config")
+    config = config.evaluation()
     try:
         config = config.replace(**parse_env_overrides(args.env))
     except (TypeError, ValueError) as err:

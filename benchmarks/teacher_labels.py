@@ -1,11 +1,13 @@
-"""Cost of the recipe's teacher labels (:class:`formation.teacher.ClassicalFollowerLabels`).
+"""Cost of the recipe's teacher labels
+(:class:`formation.training.teacher.ClassicalFollowerLabels`).
 
     python benchmarks/teacher_labels.py                 # 64 envs, the recipe's training env
     python benchmarks/teacher_labels.py --envs 256 --threads 1
 
-Two numbers, on the recipe's training env (``recipes/ddpg_formation.yaml``'s ``env`` section):
+Two numbers, on the recipe's training env (``recipes/ddpg_formation.yaml``'s ``env`` section:
+its formation and its ``config``):
 
-* labelling one batch: :meth:`~formation.controllers.ClassicalController.follower_actions`
+* labelling one batch: :meth:`~formation.control.classical.ClassicalController.follower_actions`
   on states of a rollout (the classical followers drive, with noise, so that obstacles are met;
   with ``--checkpoint``, the states a trained recipe policy visits with noise 0.2 on its
   actions, as in training late in a run);
@@ -33,10 +35,11 @@ from torchrl.envs.utils import step_mdp
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from formation.controllers import ClassicalController  # noqa: E402
-from formation.env import FormationEnv  # noqa: E402
+from formation.config import EnvConfig  # noqa: E402
+from formation.control.classical import ClassicalController  # noqa: E402
 from formation.models import load_policy  # noqa: E402
-from formation.teacher import ClassicalFollowerLabels  # noqa: E402
+from formation.sim.env import FormationEnv  # noqa: E402
+from formation.training.teacher import ClassicalFollowerLabels  # noqa: E402
 
 
 def best_ms(fn, repeats: int) -> float:
@@ -62,7 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = yaml.safe_load((ROOT / "recipes" / "ddpg_formation.yaml").read_text())["env"]
-    base = FormationEnv(cfg["formation"], num_envs=args.envs, seed=0, **cfg["overrides"])
+    # env.config: EnvConfig's groups (a YAML before the grouping: the flat env.overrides)
+    config = EnvConfig().replace(**(cfg.get("config") or cfg.get("overrides") or {}))
+    base = FormationEnv(cfg["formation"], num_envs=args.envs, seed=0, config=config)
     controller = ClassicalController(base)
     gen = torch.Generator().manual_seed(0)
     policy = load_policy(args.checkpoint, base) if args.checkpoint else None

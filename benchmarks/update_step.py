@@ -1,83 +1,59 @@
-"""Cost of one gradient update of the DDPG recipe, per group, with and without ``optim.fused``.
+"""Cost of one gradient update of the DDPG recipe, per group.
 
     python benchmarks/update_step.py                    # the recipe's defaults, 2 threads
     python benchmarks/update_step.py --threads 1 network.num_cells=128
 
 One update is what the recipe does ``optim.updates_per_batch`` times per group and iteration
-(``recipes/ddpg_formation.py``'s ``gradient_step`` and soft update): sample a batch from the
+(:meth:`formation.training.learner.GroupLearner.gradient_step`): sample a batch from the
 group's replay buffer, the DDPG loss (with its pre-tanh and teacher terms), a backward pass, a
-clipped Adam step for the actor and one for the critic, the soft target update.
+clipped fused Adam step for the actor and one for the critic, the soft target update.
 
-Both settings of ``optim.fused`` are built from the same seed on the same replay data, and
-timed in alternating blocks of ``--block`` updates of both groups (so that a machine whose
-speed drifts, as this one's does from minute to minute, drifts for both); each number is the
-median over ``--rounds`` blocks, in ms per update of one group. The soft target update alone
-is also timed both ways, TorchRL's ``SoftUpdate`` (a few Python calls per tensor) against the
-recipe's :class:`~formation.losses.ForeachSoftUpdate` (one fused ``lerp``), in ms per step of
+The learners are built as the recipe builds them (``recipes/ddpg_formation.py``'s ``build``),
+their buffers filled with ``--steps`` env steps of the untrained policy; each number is the
+median over ``--rounds`` blocks of ``--block`` updates of both groups, in ms per update of one
+group. The soft target update alone is also timed both ways, TorchRL's ``SoftUpdate`` (a few
+Python calls per tensor) against the recipe's
+:class:`~formation.training.losses.ForeachSoftUpdate` (one fused ``lerp``), in ms per step of
 one group. Not a test; run it alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
-from tensordict.nn import TensorDictSequential
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
+from formation.models import GROUPS
+from formation.training.losses import ForeachSoftUpdate
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "recipes"))
-
-import ddpg_formation as recipe  # noqa: E402
-
-from formation.losses import ForeachSoftUpdate  # noqa: E402
-from formation.models import GROUPS, NetworkConfig, make_actor, make_critic  # noqa: E402
 
 
-def build(cfg, env, rollout):
-    """Per group ``(loss, soft update, optimisers, replay buffer)`` as the recipe makes them,
-    the buffer holding ``rollout``'s transitions."""
-    torch.manual_seed(cfg.seed)
-    net = NetworkConfig(**OmegaConf.to_container(cfg.network))
-    parts = {}
-    for g in GROUPS:
-        loss = recipe.make_loss(cfg, g, make_actor(env, g, net), make_critic(env, g, net))
-        buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(cfg.buffer.memory_size),
-            sampler=RandomSampler(),
-            batch_size=cfg.buffer.batch_size,
-        )
-        buffer.extend(
-            recipe.group_batch(rollout, g, g == "followers" and cfg.loss.teacher_weight > 0)
-        )
-        parts[g] = (
-            loss,
-            ForeachSoftUpdate(loss, tau=cfg.loss.tau),
-            recipe.make_optimizers(cfg, loss),
-            buffer,
-        )
-    return parts
+def _recipe():
+    spec = importlib.util.spec_from_file_location(
+        "ddpg_formation", ROOT / "recipes" / "ddpg_formation.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def update_all(cfg, parts) -> None:
-    for loss, soft, optims, buffer in parts.values():
-        recipe.gradient_step(cfg, loss, optims, buffer.sample())
-        soft.step()
+def update_all(learners) -> None:
+    for learner in learners.values():
+        learner.gradient_step(learner.buffer.sample())
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rounds", type=int, default=12, help="timed blocks per setting")
+    parser.add_argument("--rounds", type=int, default=12, help="timed blocks")
     parser.add_argument("--block", type=int, default=20, help="updates of each group per block")
     parser.add_argument("--steps", type=int, default=40, help="env steps of replay data")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
@@ -85,37 +61,30 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    recipe = _recipe()
     with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
-        cfgs = {
-            fused: compose("ddpg_formation", [*args.overrides, f"optim.fused={fused}"])
-            for fused in (True, False)
-        }
-    cfg = cfgs[True]
+        cfg = compose("ddpg_formation", list(args.overrides))
     recipe.check_config(cfg)
-    env = recipe.make_env(cfg, cfg.env.num_envs, cfg.seed)
-    net = NetworkConfig(**OmegaConf.to_container(cfg.network))
     torch.manual_seed(cfg.seed)
-    policy = TensorDictSequential(*(make_actor(env.base_env, g, net) for g in GROUPS))
+    env, learners, explore = recipe.build(cfg)
     with torch.no_grad():
-        rollout = env.rollout(args.steps, policy, break_when_any_done=False)
-    runs = {fused: build(c, env.base_env, rollout) for fused, c in cfgs.items()}
-    for fused, parts in runs.items():  # warm up: lazy buffers, optimiser states
-        for _ in range(3):
-            update_all(cfgs[fused], parts)
-    times = {fused: [] for fused in runs}
+        rollout = env.rollout(args.steps, explore, break_when_any_done=False)
+    for learner in learners.values():
+        learner.update(rollout, learn=False)  # fills the buffer
+    for _ in range(3):  # warm up: lazy buffers, optimiser states
+        update_all(learners)
     # the soft updates of both kinds on the same losses (each construction copies the
     # sources into the targets, as the recipe's does)
     softs = {
-        kind: [kind(loss, tau=cfg.loss.tau) for loss, *_ in runs[True].values()]
+        kind: [kind(learner.loss, tau=cfg.loss.tau) for learner in learners.values()]
         for kind in (SoftUpdate, ForeachSoftUpdate)
     }
-    soft_times = {kind: [] for kind in softs}
+    times, soft_times = [], {kind: [] for kind in softs}
     for _ in range(args.rounds):
-        for fused, parts in runs.items():
-            t0 = time.perf_counter()
-            for _ in range(args.block):
-                update_all(cfgs[fused], parts)
-            times[fused].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
+        t0 = time.perf_counter()
+        for _ in range(args.block):
+            update_all(learners)
+        times.append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
         for kind, updaters in softs.items():
             t0 = time.perf_counter()
             for _ in range(args.block):
@@ -123,13 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                     updater.step()
             soft_times[kind].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
     result = {
-        "ms_per_group_update": {
-            f"fused={fused}": round(statistics.median(t), 2) for fused, t in times.items()
-        },
-        "min_ms_per_group_update": {
-            f"fused={fused}": round(min(t), 2) for fused, t in times.items()
-        },
-        "speedup": round(statistics.median(times[False]) / statistics.median(times[True]), 3),
+        "ms_per_group_update": round(statistics.median(times), 2),
+        "min_ms_per_group_update": round(min(times), 2),
         "ms_per_group_soft_update": {
             kind.__name__: round(statistics.median(t), 3) for kind, t in soft_times.items()
         },

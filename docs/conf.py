@@ -36,9 +36,9 @@ extensions = [
 ]
 source_suffix = {".md": "markdown"}
 root_doc = "index"
-# results.md and benchmarks_results.md are pulled into other pages with {include}; make_figures.py
-# is a script, not a page.
-exclude_patterns = ["_build", "results.md", "benchmarks_results.md", "Thumbs.db", ".DS_Store"]
+# benchmarks_results.md is pulled into benchmarks.md with {include}; make_figures.py is a script,
+# not a page.
+exclude_patterns = ["_build", "benchmarks_results.md", "Thumbs.db", ".DS_Store"]
 templates_path: list[str] = []
 
 myst_enable_extensions = ["colon_fence", "deflist"]

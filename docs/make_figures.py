@@ -15,8 +15,9 @@ from pathlib import Path
 
 import torch
 
-from formation.events import Event
-from formation.render import animate, plot_trajectories, record_episode
+from formation.evaluation.render import animate, plot_trajectories
+from formation.evaluation.rollout import record_episode
+from formation.sim.events import Event
 
 STATIC = Path(__file__).resolve().parent / "_static"
 

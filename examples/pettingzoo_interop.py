@@ -2,7 +2,9 @@
 
 A policy (a recipe checkpoint, or a freshly initialised one from a fixed torch seed) reads the
 PettingZoo view's per-agent observations; its actions drive both the view and a native
-``FormationEnv(num_envs=1)`` built with the same seed. At every step the observations, rewards,
+``FormationEnv(num_envs=1)`` built with the same seed. With a checkpoint, both envs are built in
+its physics (:func:`formation.models.env_from_checkpoint`: its observation options, training
+randomisation off), for any formation. At every step the observations, rewards,
 terminations, truncations and vehicle positions of the two must be identical (bit for bit: the
 view only converts tensors to numpy and back). Two episodes are run: the first after
 ``reset(seed=...)``, the second after a plain ``reset()``, which must continue both generators
@@ -12,7 +14,7 @@ Usage::
 
     python examples/pettingzoo_interop.py                          # fresh policy, paper-3
     python examples/pettingzoo_interop.py --formation paper-9 --seed 7
-    python examples/pettingzoo_interop.py --checkpoint outputs/.../policy.pt
+    python examples/pettingzoo_interop.py --checkpoint <run>/checkpoint.pt --formation paper-9
 
 Exits with status 1 (and says where) on the first mismatch, 0 when everything matches.
 """
@@ -27,8 +29,14 @@ import torch
 from tensordict import TensorDict
 
 from formation import FormationEnv
-from formation.models import load_policy, make_policy
+from formation.models import env_from_checkpoint, load_policy, make_policy
 from formation.views.pettingzoo import FormationParallelEnv
+
+
+def _env(checkpoint: str | None, formation: str, seed: int) -> FormationEnv:
+    if checkpoint:
+        return env_from_checkpoint(checkpoint, formation, num_envs=1, seed=seed)
+    return FormationEnv(formation, num_envs=1, seed=seed)
 
 
 def _policy(checkpoint: str | None, env: FormationEnv, torch_seed: int):
@@ -85,8 +93,8 @@ def run(
 ) -> list[str]:
     """Runs the comparison; returns the list of mismatches (empty: everything agreed)."""
     torch.set_num_threads(1)
-    native = FormationEnv(formation, num_envs=1, seed=seed)
-    view = FormationParallelEnv(formation, seed=seed)
+    native = _env(checkpoint, formation, seed)
+    view = FormationParallelEnv(env=_env(checkpoint, formation, seed))
     policy = _policy(checkpoint, native, torch_seed)
     source = checkpoint or f"fresh policy (torch seed {torch_seed})"
     if verbose:

@@ -7,9 +7,9 @@ The public surface::
 """
 
 from formation.config import EnvConfig
-from formation.env import FormationEnv
-from formation.events import Event
-from formation.scenario import evaluation_bank
+from formation.sim.env import FormationEnv
+from formation.sim.events import Event
+from formation.sim.layouts import evaluation_bank
 from formation.tree import LEFT, RIGHT, Follower, Formation, FormationError
 
 __all__ = [

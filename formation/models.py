@@ -1,13 +1,16 @@
-"""Actor and critic builders for the two groups (DDPG, distributed training and execution).
+"""Actor and critic builders for the two groups (DDPG, distributed training and execution),
+and loading a trained policy from a checkpoint.
 
 Every network is a :class:`~torchrl.modules.MultiAgentMLP` with ``share_params=True`` and
 ``centralized=False``: one network per group whose parameters do not depend on the group size,
 applied to each vehicle's local observation. A follower actor trained on 2 followers therefore
-loads unchanged into a formation of 8 or 80 (:func:`load_policy`).
+loads unchanged into a formation of 8 or 80 (:func:`load_policy`), as long as the env has the
+checkpoint's observation layout (:func:`env_from_checkpoint` builds one).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,14 +20,24 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MultiAgentMLP, TanhModule, ValueOperator
 
+from formation.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
+from formation.config import EnvConfig
+from formation.sim.env import FormationEnv
+from formation.sim.features import LAYOUT_OPTIONS, layout_record
+from formation.tree import Formation
+
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "CheckpointError",
+    "ObservationLayoutError",
     "NetworkConfig",
     "make_actor",
     "make_critic",
     "make_policy",
     "load_policy",
     "load_checkpoint",
+    "checkpoint_env_config",
+    "env_from_checkpoint",
     "average_weights",
     "averaging_window_start",
     "GROUPS",
@@ -45,14 +58,9 @@ class NetworkConfig:
     """Hidden layers."""
     activation: str = "relu"
     """One of tanh, relu, elu."""
-    critic_layer_norm: bool = False
-    """A LayerNorm after each hidden layer of the critics (before the activation); the
-    actors never have one, so a policy loads the same either way."""
 
 
-def _mlp(
-    n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device, layer_norm: bool = False
-) -> MultiAgentMLP:
+def _mlp(n_in: int, n_out: int, n_agents: int, net: NetworkConfig, device) -> MultiAgentMLP:
     if net.activation not in _ACTIVATIONS:
         raise ValueError(
             f"network activation must be one of {sorted(_ACTIVATIONS)}, got {net.activation!r}"
@@ -67,11 +75,6 @@ def _mlp(
         num_cells=net.num_cells,
         activation_class=_ACTIVATIONS[net.activation],
         device=device,
-        **(
-            {"norm_class": torch.nn.LayerNorm, "norm_kwargs": {"normalized_shape": net.num_cells}}
-            if layer_norm
-            else {}
-        ),
     )
 
 
@@ -103,7 +106,7 @@ def make_critic(env, group: str, net: NetworkConfig | None = None) -> ValueOpera
     net = net or NetworkConfig()
     n_obs, n_act, n_agents = _sizes(env, group)
     return ValueOperator(
-        _mlp(n_obs + n_act, 1, n_agents, net, env.device, layer_norm=net.critic_layer_norm),
+        _mlp(n_obs + n_act, 1, n_agents, net, env.device),
         in_keys=[(group, "observation"), (group, "action")],
         out_keys=[(group, "state_action_value")],
     )
@@ -169,46 +172,172 @@ def averaging_window_start(frames: int, total_frames: int, fraction: float) -> f
     return min(float(frames), (1.0 - fraction) * total_frames)
 
 
-CHECKPOINT_FORMAT = "formation-ddpg/2"
-"""Written into every recipe checkpoint. Version 2: the observation blocks are stored feature by
-feature (:mod:`formation.observations`); version 1 (formation 0.1) interleaved them, so its
-actors would read scrambled observations."""
+# ---------------------------------------------------------------------------------- loading
+class ObservationLayoutError(CheckpointError):
+    """A checkpoint's actors read another observation layout than the env's (other sensing
+    options, so other observation sizes or feature orders)."""
 
 
-def load_checkpoint(path: str | Path) -> dict:
-    """Loads a recipe checkpoint with ``weights_only=True`` (no pickled code is run).
+_REMOVED_NETWORK_KEYS = ("critic_layer_norm",)
+"""``"network"`` entries of older checkpoints that only shaped the critics: the actors load
+the same without them."""
 
-    Raises:
-        FileNotFoundError: no file at ``path``.
-        ValueError: the file is not a formation checkpoint, or one of another format version.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, Mapping) or "actors" not in ckpt or "network" not in ckpt:
-        raise ValueError(f"{path} is not a formation checkpoint (no 'actors'/'network' entries)")
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{path} has checkpoint format {ckpt.get('format')!r}, this version reads "
-            f"{CHECKPOINT_FORMAT!r} (formation 0.1 checkpoints order the observations "
-            "differently: retrain)"
-        )
-    return dict(ckpt)
+
+def _source(path_or_checkpoint) -> str:
+    if isinstance(path_or_checkpoint, Mapping):
+        return "the checkpoint"
+    return f"checkpoint {path_or_checkpoint}"
+
+
+def _as_checkpoint(path_or_checkpoint: str | Path | Mapping) -> Mapping:
+    if isinstance(path_or_checkpoint, Mapping):
+        missing = [k for k in ("actors", "network") if k not in path_or_checkpoint]
+        if missing:
+            raise CheckpointError(f"the checkpoint has no {', '.join(map(repr, missing))}")
+        return path_or_checkpoint
+    return load_checkpoint(path_or_checkpoint)
+
+
+def _network_config(stored: Mapping, source: str) -> NetworkConfig:
+    names = {f.name for f in dataclasses.fields(NetworkConfig)}
+    kept = {k: v for k, v in stored.items() if k not in _REMOVED_NETWORK_KEYS}
+    unknown = sorted(set(kept) - names)
+    if unknown:
+        raise CheckpointError(f"{source}: unknown network entries {unknown}")
+    return NetworkConfig(**kept)
+
+
+def checkpoint_env_config(path_or_checkpoint: str | Path | Mapping) -> EnvConfig | None:
+    """The :class:`~formation.config.EnvConfig` a checkpoint was trained in (its
+    ``"env_config"`` entry, nested or the flat dict of formation 0.1), or ``None`` where it
+    holds none. Training-only randomisation included: :meth:`EnvConfig.evaluation` turns it
+    off."""
+    ckpt = _as_checkpoint(path_or_checkpoint)
+    stored = ckpt.get("env_config")
+    if stored is None:
+        return None
+    try:
+        return EnvConfig.from_dict(stored)
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{_source(path_or_checkpoint)}: its env_config: {err}") from None
+
+
+def observation_sizes(actors: Mapping[str, Mapping[str, torch.Tensor]]) -> dict[str, int]:
+    """``{group: observation size}`` the actor weights ``{group: state_dict}`` read (the
+    input width of each group's first layer)."""
+    sizes = {}
+    for group in GROUPS:
+        first = [v for k, v in actors[group].items() if k.endswith("params.0.weight")]
+        if len(first) != 1:
+            raise CheckpointError(f"the {group} actor weights have no single first layer")
+        sizes[group] = int(first[0].shape[-1])
+    return sizes
+
+
+def _check_layout(ckpt: Mapping, env, source: str) -> None:
+    """Raises :class:`ObservationLayoutError` where ``env``'s observations are not laid out as
+    the checkpoint's actors read them: its recorded ``observation_layout`` (a checkpoint of
+    formation 0.1, which records none, by its env config) against the env's, feature by
+    feature, and the actors' input sizes against the env's."""
+    trained = observation_sizes(ckpt["actors"])
+    sizes = {g: int(env.observation_spec[g, "observation"].shape[-1]) for g in GROUPS}
+    stored = checkpoint_env_config(ckpt)
+    recorded = ckpt.get("observation_layout")
+    if recorded is None and stored is not None:
+        recorded = layout_record(stored)
+    mine = layout_record(env.config)
+    options = []
+    if stored is not None:
+        for key in LAYOUT_OPTIONS:
+            a, b = getattr(stored.sensing, key), getattr(env.config.sensing, key)
+            if (a > 0 if key == "slot_error_scale" else a) != (
+                b > 0 if key == "slot_error_scale" else b
+            ):
+                options.append(f"sensing.{key} (checkpoint {a!r}, env {b!r})")
+    same_layout = recorded is None or [list(map(list, recorded[g])) for g in GROUPS] == [
+        mine[g] for g in GROUPS
+    ]
+    if trained == sizes and same_layout and not options:
+        return
+    parts = [
+        f"{g} observations of {trained[g]} values in the checkpoint, {sizes[g]} in the env"
+        for g in GROUPS
+        if trained[g] != sizes[g]
+    ]
+    if recorded is not None and not same_layout:
+        for g in GROUPS:
+            theirs = [entry[0] for entry in recorded[g]]
+            ours = [entry[0] for entry in mine[g]]
+            if theirs != ours:
+                parts.append(f"{g} features {theirs} in the checkpoint, {ours} in the env")
+    if options:
+        parts.append("differing options: " + ", ".join(options))
+    raise ObservationLayoutError(
+        f"{source} was trained on another observation layout than this env's ("
+        + "; ".join(parts)
+        + "). Build a matching env with formation.models.env_from_checkpoint(path, "
+        "formation=..., num_envs=...), or FormationEnv(..., config=EnvConfig.from_dict("
+        "checkpoint['env_config']).evaluation())"
+    )
 
 
 def load_policy(path_or_checkpoint: str | Path | Mapping, env) -> TensorDictSequential:
     """The trained policy of a checkpoint, rebuilt for ``env``'s formation size.
 
     The shared follower network's parameters do not depend on the number of followers, so the
-    same weights drive any formation.
+    same weights drive any formation; the observations must be laid out as in training.
+
+    Args:
+        path_or_checkpoint: a checkpoint file, or a checkpoint already loaded (a mapping with
+            ``"actors"`` and ``"network"``; ``"env_config"`` optional).
+        env: a :class:`~formation.sim.env.FormationEnv` (or anything with its specs and
+            ``config``).
+
+    Raises:
+        CheckpointError: the file cannot be loaded (:func:`formation.checkpoint.load_checkpoint`).
+        ObservationLayoutError: ``env``'s observation layout differs from the checkpoint's
+            (the message names the differing options and how to build a matching env).
     """
-    ckpt = (
-        path_or_checkpoint
-        if isinstance(path_or_checkpoint, Mapping)
-        else load_checkpoint(path_or_checkpoint)
-    )
-    policy = make_policy(env, NetworkConfig(**ckpt["network"]))
+    ckpt = _as_checkpoint(path_or_checkpoint)
+    source = _source(path_or_checkpoint)
+    _check_layout(ckpt, env, source)
+    policy = make_policy(env, _network_config(ckpt["network"], source))
     for group, actor in zip(GROUPS, policy, strict=True):
         actor.load_state_dict(ckpt["actors"][group])
     return policy
+
+
+def env_from_checkpoint(
+    path_or_checkpoint: str | Path | Mapping,
+    formation: Formation | str | Mapping | None = None,
+    num_envs: int = 1,
+    **kwargs,
+) -> FormationEnv:
+    """A :class:`~formation.sim.env.FormationEnv` in a checkpoint's evaluation physics: its
+    stored config with the training-only randomisation off (the task's defaults where it holds
+    none), so that :func:`load_policy` fits it.
+
+    Args:
+        path_or_checkpoint: a checkpoint file or a checkpoint already loaded.
+        formation: any formation (preset name, file, :class:`~formation.tree.Formation`);
+            default the checkpoint's training formation (``"paper-3"`` where it holds none).
+        num_envs: formations stepped at once.
+        **kwargs: more :class:`~formation.sim.env.FormationEnv` arguments (``obstacles``,
+            ``seed``, ``device``, ...) and config overrides (``max_steps=200``,
+            ``**{"world.dt": 0.25}``) on top of the checkpoint's.
+
+    Example::
+
+        env = env_from_checkpoint("outputs/run/checkpoint.pt", "paper-9", num_envs=8)
+        policy = load_policy("outputs/run/checkpoint.pt", env)
+    """
+    if "config" in kwargs:
+        raise TypeError(
+            "env_from_checkpoint takes the config from the checkpoint: give changes as "
+            "keyword overrides (max_steps=..., **{'group.key': ...}) instead of config="
+        )
+    ckpt = _as_checkpoint(path_or_checkpoint)
+    config = (checkpoint_env_config(ckpt) or EnvConfig()).evaluation()
+    if formation is None:
+        formation = ckpt.get("formation") or "paper-3"
+    return FormationEnv(formation, num_envs=num_envs, config=config, **kwargs)

@@ -1,4 +1,4 @@
-"""The formation tree: who follows whom, and where (SPEC.md §4).
+"""The formation tree: who follows whom, and where (docs/task.md, *Formation*).
 
 A :class:`Formation` is a tree rooted at the leader. Every follower ``j`` has a parent
 ``P(j)`` (the leader or another follower) and a slot in the parent's body frame at distance
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import yaml
 
 __all__ = [
     "Follower",
@@ -102,8 +103,8 @@ class Formation:
     # ------------------------------------------------------------------ construction
     @classmethod
     def preset(cls, name: str) -> Formation:
-        """One of the named formations: ``paper-3``, ``paper-5``, ``paper-9`` (SPEC.md §4) or
-        ``recursive-27``, ``recursive-81`` (:meth:`recursive`)."""
+        """One of the named formations: ``paper-3``, ``paper-5``, ``paper-9`` (docs/task.md,
+        *Formation*) or ``recursive-27``, ``recursive-81`` (:meth:`recursive`)."""
         if name not in PRESETS:
             raise FormationError(
                 f"unknown formation preset {name!r}; known presets: {', '.join(sorted(PRESETS))}"
@@ -164,15 +165,15 @@ class Formation:
     def from_file(cls, path: str | Path) -> Formation:
         """Loads a formation from a ``.yaml``/``.yml`` or ``.json`` file (see :meth:`from_dict`)."""
         path = Path(path)
-        text = path.read_text()
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        elif path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
+        suffix = path.suffix.lower()
+        if suffix not in (".yaml", ".yml", ".json"):
             raise FormationError(f"{path}: a formation file must end in .yaml, .yml or .json")
+        text = path.read_text()
+        try:
+            data = json.loads(text) if suffix == ".json" else yaml.safe_load(text)
+        except (yaml.YAMLError, json.JSONDecodeError) as err:
+            kind = "JSON" if suffix == ".json" else "YAML"
+            raise FormationError(f"{path}: not valid {kind}: {err}") from None
         try:
             return cls.from_dict(data)
         except FormationError as err:

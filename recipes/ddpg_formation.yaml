@@ -1,6 +1,6 @@
 # DDPG for distributed, scalable leader-follower formations (Huang et al., Aerospace 2023).
 # Every hyper-parameter of recipes/ddpg_formation.py lives here; the typed schema is
-# formation/recipe_config.py (a mistyped key or a wrong type fails at start).
+# formation/training/schema.py (a mistyped key or a wrong type fails at start).
 defaults:
   - recipe_schema
   - _self_
@@ -12,31 +12,35 @@ output_dir: null             # run folder; null: outputs/<date>_<time>_<exp_name
 
 env:
   formation: paper-3         # training formation: a preset name or a YAML/JSON formation file
-  mix_formations: []        # more training formations with as many followers (e.g. recipes/formations/chain-3.yaml) ...
-  mix_share: 0.5             # ... drawn by this share of the episodes (the rest: env.formation)
   num_envs: 64               # formations simulated in parallel
-  overrides:                 # formation.EnvConfig fields; add others with +env.overrides.max_steps=300
-    slot_error_scale: 2.0    # followers also see tanh(slot error / 2 m): +19 pts paper-3, +42 pts paper-9 (docs/training.md)
-    formation_scale_min: 0.6 # each training episode scales the slot distances by U(0.6, 2.5) ...
-    formation_scale_max: 2.5
-    bearing_jitter: 0.3      # ... and moves each slot bearing by U(-0.3, 0.3) rad
-    leader_sees_half_width: true  # the leader sees its formation's half-width ...
-    leader_clearance_weight: 0.5  # ... and is paid to keep that much room from obstacles
-    leader_turn_speed_fraction: 1.0  # the leader's turn range shrinks with its formation's radius R: (20 - 10 m/s) / R ...
-    leader_sees_turn_range: true     # ... and it sees that range (docs/training.md: paper-9 89 -> 91 %, seed 1 64 -> 87 %)
-    leader_turn_change_weight: 0.5   # the leader pays for changing its turn rate from one step to the next ...
-    leader_turn_change_free_distance: 30.0  # ... in open space only (faded out within 30 m of its clearance) ...
-    leader_sees_turn_rate: true      # ... and sees its turn rate: no zig-zag, paper-3 settled error 8.2 -> 4.4 % over 8 seeds (docs/training.md)
-    follower_only_obstacles: 8       # 8 training discs only the followers sense (contact: -100, ends nothing): paper-9 86 -> 93 %, recursive-27 34 -> 49 % over 6 seeds; settled error 4.7 -> 6.8 % (docs/training.md)
-    in_slot_bonus: 0.5               # followers are paid 0.5 (SPEC: 0.1) per step within 1 m of their slot ...
-    start_jitter: 0.5                # ... each follower starts up to 0.5 d off its start, behind its slot as well as ahead ...
-    follower_turn_change_weight: 0.5 # ... pays for changing its turn rate ...
-    follower_sees_turn_rate: true    # ... and sees it: settled error 6.8 -> 5.1 %, paper-9 93 -> 96 %, recursive-27 49 -> 55 % over 6 seeds (docs/training.md)
-    leader_width_scale_max: 3.0      # the leader trains with its half-width and radius widened by U(1, 3): recursive-27 55 -> 66 % over 6 seeds (docs/training.md)
+  config:                    # formation.EnvConfig by group (formation/config.py); others at their defaults
+    world: {}                # e.g. +env.config.world.max_steps=300
+    obstacles: {}            # e.g. +env.config.obstacles.max_obstacles=0
+    vehicles:
+      leader_turn_speed_fraction: 1.0  # the leader's turn range keeps its farthest slot below this share of follower_max_speed (0: its full turn rate)
+    sensing:
+      slot_error_scale: 2.0            # followers also see tanh(slot error in their body frame / this), m (0: off)
+      leader_sees_half_width: true     # the leader sees its formation's half-width / sensing_range
+      leader_sees_turn_range: true     # the leader sees its turn range / leader_max_turn_rate
+      leader_sees_turn_rate: true      # the leader sees its current turn rate / its turn range
+      follower_sees_turn_rate: true    # followers see their current turn rate / follower_max_turn_rate
+    rewards:
+      leader_clearance_weight: 0.5     # weight of the leader's penalty for coming within half-width + margin of an obstacle
+      leader_turn_change_weight: 0.5   # weight of the leader's penalty on changing its turn rate between steps
+      leader_turn_change_free_distance: 30.0  # that penalty fades out over this distance towards its clearance, m (0: everywhere)
+      follower_turn_change_weight: 0.5 # weight of the followers' penalty on changing their turn rate between steps
+      in_slot_bonus: 0.5               # reward per step of a follower within in_slot_radius of its slot
+    randomization:                     # training episodes only (never in validation or evaluation)
+      formation_scale_min: 0.6         # each episode scales the slot distances by a factor drawn from [min, max]
+      formation_scale_max: 2.5         # (the upper end of that factor)
+      bearing_jitter: 0.3              # each episode moves each slot bearing by up to this, rad
+      start_jitter: 0.5                # each follower starts up to this times its slot distance off its start, m per m
+      leader_width_scale_max: 3.0      # the leader trains with its half-width and radius widened by a factor drawn from [1, this]
+      follower_only_obstacles: 8       # extra discs per layout that only the followers sense (contact: the collision penalty, ends nothing)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
-  total_frames: 1088000      # env steps of training (about 11 min at 1,600 frames/s on 2 cores)
+  total_frames: 1088000      # env steps of training
   init_random_frames: 6400   # first env steps taken with uniform random actions
 
 buffer:
@@ -44,56 +48,46 @@ buffer:
   batch_size: 256            # transitions per gradient step [paper]
 
 optim:
-  actor_lr: 0.001            # [paper]
-  critic_lr: 0.002           # [paper]
+  actor_lr: 0.001            # Adam learning rate of the actors [paper]
+  critic_lr: 0.002           # Adam learning rate of the critics [paper]
   updates_per_batch: 16      # gradient steps per group per iteration
-  leader_updates_per_batch: null  # the leader's own count (null: updates_per_batch)
-  actor_update_interval: 1   # each group's actor steps at every this-th of its critic's gradient steps (TD3's delay: 2)
-  max_grad_norm: 1.0         # gradient clipping (0: off)
-  weight_decay: 0.0          # Adam weight decay
-  fused: true                # Adam's fused kernel and a foreach gradient norm: the same update in fewer ops (false: one op per tensor)
+  max_grad_norm: 1.0         # each gradient step clips the actor's and the critic's gradient to this norm (0: off)
 
 loss:
-  gamma: 0.95                # discount, TD(0) [paper]
-  tau: 0.005                 # soft target update [paper]
-  preactivation_weight:      # per group: actor loss + this * mean(pre-tanh action^2) (docs/training.md)
-    leader: 0.001            # keeps the leader's turn off the tanh's flat end (seed 2 trains)
-    followers: 0.001         # the followers' actor
-  teacher_weight: 8.0        # followers: actor loss + this * mean((action - classical follower's action)^2): recursive-27 64.8 -> 68.8 %, its settled error 14.5 -> 7.8 % over 4 seeds (0: off; docs/training.md)
+  gamma: 0.95                # discount per step of the TD(0) target [paper]
+  tau: 0.005                 # soft target update: target += tau * (network - target) per gradient step [paper]
+  preactivation_weight:      # per group: actor loss + this * mean(pre-tanh action^2), keeps the action off the tanh's flat ends
+    leader: 0.001
+    followers: 0.001
+  teacher_weight: 8.0        # followers: actor loss + this * mean((action - classical follower's action)^2) (0: off)
 
 network:
   num_cells: 256             # hidden units per layer, actors and critics
   depth: 2                   # hidden layers
   activation: relu           # tanh | relu | elu
-  critic_layer_norm: false   # a LayerNorm after each hidden layer of both critics (the actors never)
 
 exploration:
   sigma_init: 0.5            # Gaussian action noise at the start (actions in [-1, 1])
   sigma_end: 0.05            # noise after annealing
   annealing_fraction: 0.6    # share of the iterations over which sigma falls linearly
-  teacher_share_init: 0.0    # share of follower steps that execute the teacher's action (needs loss.teacher_weight > 0; 0: off) ...
-  teacher_share_fraction: 0.2  # ... falling linearly to 0 over this share of the iterations
 
 train:
-  time_budget_s: 870.0       # wall-clock seconds of the whole run (0: no limit): keeps the default run under 15 min on a slow machine too ...
-  budget_includes_report: true  # ... the report included: training stops early enough for it, by the classical rows' time measured first (false: the budget bounds training alone)
+  time_budget_s: 870.0       # wall-clock limit of the whole run, the report included: training stops early enough for it, s (0: no limit)
 
 eval:
   interval_frames: 64000     # validate the deterministic policy every this many env steps (0: never)
-  num_layouts_during_training: 50   # validation layouts (disjoint from the bank) for those checks
-  use_best: false            # report best.pt (best validation score) instead of the last (averaged) weights
-  selection_error_weight: 0.1   # validation score = success - this * settled slot error / d
-  selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): best.pt by the mean score
-  keep_validated: false      # also keep each validated policy as <run>/validated/<frames>.pt
-  average_fraction: 0.77     # policy = mean actor weights of the snapshots in the last 77 % of total_frames, from 256,000 (before: the latest; 0: current; docs/training.md)
-  snapshot_interval_frames: 16000  # the average's snapshots every this many env steps, validated or not: runs stopped at 288,000 frames, recursive-27 55 -> 63 % over 4 seeds (null: at validations; docs/training.md)
+  num_layouts_during_training: 50   # validation layouts (disjoint from the bank) per formation of each validation
+  selection_error_weight: 0.1   # validation score = success rate - this * settled slot error / d
+  selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): <run>/best.pt has the best score averaged over these and env.formation
+  average_fraction: 0.77     # the deployed policy: the mean actor weights of the snapshots in this last share of total_frames (before it: the latest; 0: the current weights)
+  snapshot_interval_frames: 16000  # a snapshot of the actor weights for that mean every this many env steps
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
-  num_layouts: 100           # bank layouts of the final evaluation (SPEC §2)
+  num_layouts: 100           # evaluation bank layouts per formation in the final report
   compare_classical: true    # add the classical controller's rows to the report
   render: true               # a trajectory plot and an animation per formation
 
-shield:                      # a safety filter of the actions at evaluation: never in training (formation/shield.py)
-  report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows: README run recursive-27 86 -> 97 % (docs/evaluation.md)
+shield:                      # a safety filter of the actions at evaluation: never in training (formation/control/shield.py)
+  report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows
   horizon_steps: 3           # a vehicle keeps its action unless holding it this many steps comes within margin of a contact ...
   leader_turn_angle: 0.6     # ... the leader's horizon: long enough to turn this far at its turn range, rad
   margin: 1.0                # clearance kept beyond contact, m

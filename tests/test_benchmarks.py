@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from formation import FormationEnv
-from formation.evaluate import evaluate, resolve_policy
+from formation.evaluation import evaluate, resolve_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,8 +28,8 @@ def test_slot_error_sources_add_up_to_the_settled_error():
     # evaluation's settled error, and every sample falls in exactly one situation
     result = evaluate("classical", "paper-3", num_layouts=1)
     settled = result["formation_error"]["overall"]["settled_m"]
-    steps = round(result["episode_length_s"] / env.config.dt)
-    assert samples == 2 * (steps - round(20.0 / env.config.dt) + 1)
+    steps = round(result["episode_length_s"] / env.config.world.dt)
+    assert samples == 2 * (steps - round(20.0 / env.config.world.dt) + 1)
     assert parts["leader"]["steps"] == samples // 2 and parts["leader"]["turn_change_sum"] >= 0
     assert total / samples == pytest.approx(settled, rel=1e-5)
     rel = result["formation_error"]["overall"]["settled_rel"]
@@ -52,10 +52,17 @@ def test_slot_error_sources_cli_env_overrides(tmp_path, capsys, tiny_checkpoint)
     from formation import EnvConfig
 
     # the classical rows use only the checkpoint's env config
-    ckpt = tiny_checkpoint(env_config=EnvConfig(max_steps=45))
+    ckpt = tiny_checkpoint(env_config=EnvConfig().replace(max_steps=45))
     sources, out = _load("slot_error_sources"), tmp_path / "s.json"
     args = ["--checkpoint", str(ckpt), "--policy", "classical", "--formations", "paper-3"]
-    empty = ["--env", "min_obstacles=0", "--env", "max_obstacles=0", "--num-layouts", "2"]
+    empty = [
+        "--env",
+        "obstacles.min_obstacles=0",
+        "--env",
+        "obstacles.max_obstacles=0",
+        "--num-layouts",
+        "2",
+    ]
     assert sources.main([*args, *empty, "--out", str(out)]) == 0
     parts = json.loads(out.read_text())[0]["sources"]
     assert parts["slot in an obstacle"]["samples"] == parts["near an obstacle"]["samples"] == 0
@@ -64,7 +71,7 @@ def test_slot_error_sources_cli_env_overrides(tmp_path, capsys, tiny_checkpoint)
     with pytest.raises(SystemExit) as err:
         sources.main([*args, "--env", "max_obstacle=0"])
     assert err.value.code == 2
-    assert "--env: unknown EnvConfig key(s) ['max_obstacle']" in capsys.readouterr().err
+    assert "'max_obstacle' is no EnvConfig key" in capsys.readouterr().err
 
 
 def test_slot_error_sources_floor_counts_a_slot_inside_a_disc():

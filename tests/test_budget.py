@@ -1,8 +1,8 @@
-"""formation.budget.RunBudget, on a fake clock."""
+"""formation.training.budget.RunBudget, on a fake clock."""
 
 import pytest
 
-from formation.budget import RunBudget
+from formation.training.budget import RunBudget
 
 
 class Clock:
@@ -18,14 +18,7 @@ def test_no_budget_never_stops():
     budget = RunBudget(0.0, clock=clock)
     budget.reserve(1e6)
     clock.now += 1e9
-    assert not budget.exhausted(training_s=1e9)
-
-
-def test_training_only_budget_stops_at_the_training_time():
-    budget = RunBudget(50.0, include_report=False, clock=Clock())
-    budget.reserve(40.0)  # ignored: the report is outside this budget
-    assert not budget.exhausted(training_s=49.9)
-    assert budget.exhausted(training_s=50.0)
+    assert not budget.exhausted()
 
 
 def test_the_report_reserve_and_the_next_iteration_are_kept():
@@ -38,12 +31,12 @@ def test_the_report_reserve_and_the_next_iteration_are_kept():
         budget.iteration(2.0)
     # 16 s so far + 2 s of a next iteration + 20 s of report = 38 s: go on
     assert budget.elapsed_s() == pytest.approx(16.0)
-    assert not budget.exhausted(training_s=6.0)
+    assert not budget.exhausted()
     clock.now += 61.0  # 77 s so far: 77 + 2 + 20 = 99 <= 100
-    assert not budget.exhausted(training_s=67.0)
-    assert budget.exhausted(training_s=67.0, next_extra_s=1.5)  # a validation next: 100.5
+    assert not budget.exhausted()
+    assert budget.exhausted(next_extra_s=1.5)  # a validation next: 100.5
     clock.now += 1.5
-    assert budget.exhausted(training_s=68.5)
+    assert budget.exhausted()
 
 
 def test_a_slower_machine_keeps_a_larger_reserve():
@@ -76,10 +69,9 @@ def test_a_resumed_run_counts_its_earlier_time():
     budget = RunBudget(100.0, spent_s=90.0, clock=clock, started=clock.now - 5.0)
     assert budget.elapsed_s() == pytest.approx(95.0)
     budget.reserve(6.0)
-    assert budget.exhausted(training_s=90.0)
+    assert budget.exhausted()
     assert budget.summary() == {
         "budget_s": 100.0,
-        "include_report": True,
         "report_reserve_measured_s": 6.0,
         "slowdown": 1.0,
         "report_reserve_s": 6.0,

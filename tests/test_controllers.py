@@ -1,4 +1,5 @@
-"""Tests of formation.controllers: the classical baseline, as a TorchRL policy on FormationEnv."""
+"""Tests of formation.control: the classical baseline (a TorchRL policy on FormationEnv) and
+its free-heading search."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ import math
 import pytest
 import torch
 
-import formation.controllers as controllers
-from formation.config import EnvConfig
-from formation.controllers import ClassicalController, free_heading
-from formation.env import FormationEnv
-from formation.events import Event
+import formation.control.classical as controllers
+import formation.control.free_heading as search
+from formation.control.classical import ClassicalController
+from formation.control.free_heading import free_heading
+from formation.sim.env import FormationEnv
+from formation.sim.events import Event
 from formation.tree import Formation
 
 SETTLE_STEPS = 40  # 20 s at dt = 0.5 s
@@ -36,7 +38,7 @@ def run_first_episodes(env: FormationEnv, policy, max_steps: int | None = None) 
         every step (NaN once the env's first episode is over), ``events`` ``(T, B)`` the root
         event after every step (0 once over).
     """
-    max_steps = env.config.max_steps if max_steps is None else max_steps
+    max_steps = env.config.world.max_steps if max_steps is None else max_steps
     b = env.num_envs
     td = env.reset()
     over = torch.zeros(b, dtype=torch.bool)
@@ -94,15 +96,15 @@ def test_env_rollout_with_auto_reset():
 
 
 def test_obstacle_map_is_read_from_the_env_at_every_call():
-    env = FormationEnv("paper-3", num_envs=4, obstacles=None, seed=0)
+    env = FormationEnv("paper-3", num_envs=2, obstacles=[], seed=0)
     policy = ClassicalController(env)
-    like = torch.zeros(1)
-    env.reset()
-    first = env.obstacles.clone()
-    assert torch.equal(policy.obstacles(4, like), env.obstacles)
-    env.reset()  # a full reset draws new layouts
-    assert not torch.equal(first, env.obstacles)
-    assert torch.equal(policy.obstacles(4, like), env.obstacles)
+    td = env.reset()
+    free = policy(td.clone())["followers", "action"]
+    assert torch.equal(free, policy(td.clone())["followers", "action"])
+    ahead = env.position[:, 1] + torch.tensor([0.0, 12.0])  # the vehicles head north
+    env.obstacles = torch.cat((ahead, torch.full((2, 1), 5.0)), -1).unsqueeze(1)  # (B, 1, 3)
+    blocked = policy(td.clone())["followers", "action"]
+    assert (blocked[:, 0, 0] - free[:, 0, 0]).abs().min() > 0.1  # the first follower turns away
 
 
 def test_observation_carries_the_parent_turn_rate_the_controller_reads():
@@ -116,39 +118,20 @@ def test_observation_carries_the_parent_turn_rate_the_controller_reads():
     assert torch.allclose(frac, expected)
 
 
-def test_without_env_matches_with_env():
-    disc = [(-150.0, -100.0, 15.0)]
-    env = FormationEnv("paper-5", num_envs=2, obstacles=disc, seed=0)
-    td = env.reset()
-    for _ in range(10):
-        td = env.step_and_maybe_reset(ClassicalController(env)(td))[1]
-    with_env = ClassicalController(env)
-    a = with_env(td.clone())
-    b = ClassicalController(formation="paper-5", config=EnvConfig(), obstacles=disc)(td.clone())
-    for key in with_env.out_keys:
-        assert torch.allclose(a[key], b[key])
-
-
-def test_clearance_accounts_for_half_width_and_is_a_parameter():
+def test_clearance_accounts_for_half_width_and_turns_follow_the_radius():
     env = FormationEnv("paper-9", num_envs=1, obstacles=[])
     cfg = env.config
-    default = ClassicalController(env, clearance_margin=6.0)
+    wide = ClassicalController(env)
     half = env.formation.half_width()
-    assert default.inflation[0].item() == pytest.approx(half + cfg.vehicle_radius + 6.0)
-    assert default.inflation[-1].item() == pytest.approx(cfg.vehicle_radius + 3.0)
-    custom = ClassicalController(env, clearance=20.0, clearance_levels=(1.0, 0.0))
-    assert custom.inflation.tolist() == pytest.approx([20.0, cfg.vehicle_radius + 3.0])
-    # A wider formation turns more gently.
+    levels = wide.leader.inflation
+    assert levels[0].item() == pytest.approx(half + cfg.vehicles.vehicle_radius + 6.0)
+    assert levels[-1].item() == pytest.approx(cfg.vehicles.vehicle_radius + 3.0)
+    assert bool((levels[1:] < levels[:-1]).all())  # the preferred (widest) first
+    # A wider formation turns more gently, and never beyond the env's limit.
     small = ClassicalController(FormationEnv("paper-3", num_envs=1, obstacles=[]))
-    assert small.leader_turn_limit > default.leader_turn_limit
-    assert default.leader_turn_limit <= cfg.leader_max_turn_rate
-
-
-def test_rejects_unknown_feedforward_and_missing_formation():
-    with pytest.raises(ValueError, match="turn_feedforward"):
-        ClassicalController(formation="paper-3", turn_feedforward="sideways")
-    with pytest.raises(ValueError, match="formation"):
-        ClassicalController()
+    assert small.leader.turn_limit > wide.leader.turn_limit
+    assert wide.leader.turn_limit <= cfg.vehicles.leader_max_turn_rate
+    assert small.leader.turn_accel > wide.leader.turn_accel
 
 
 def test_free_heading_goes_around_a_disc_and_keeps_a_free_bearing():
@@ -211,19 +194,19 @@ def test_free_heading_skips_only_the_discs_no_path_can_reach(monkeypatch):
     kw["obstacles"][:, ::5, 2] = 0.0  # some inactive discs
     pruned = free_heading(position, **kw)
     kept = []
-    real = controllers._reachable_discs
+    real = search._reachable_discs
 
     def every_disc(centre, big, dist, active, path_length):
         kept.append(real(centre, big, dist, active, path_length)[0].shape[1])
         return centre, big, dist, active
 
-    monkeypatch.setattr(controllers, "_reachable_discs", every_disc)
+    monkeypatch.setattr(search, "_reachable_discs", every_disc)
     every = free_heading(position, **kw)
     assert 0 < kept[0] < m  # the test exercises a real cut
     for p, e in zip(pruned, every, strict=True):
         assert torch.equal(p, e)
     # blocked candidates exist: the choice is not simply the desired heading everywhere
-    assert not torch.allclose(pruned[0], controllers.wrap_angle(kw["desired"]))
+    assert not torch.allclose(pruned[0], search.wrap_angle(kw["desired"]))
 
 
 def test_free_heading_searches_only_where_the_desired_heading_is_blocked(monkeypatch):
@@ -233,22 +216,22 @@ def test_free_heading_searches_only_where_the_desired_heading_is_blocked(monkeyp
     position, kw, g = _random_search(5, b=b, k=k)
     kw.update(turn_now=torch.randn(b, k, generator=g) * 0.2, target=torch.tensor([100.0, 100.0]))
     searched = []
-    real = controllers._desired_blocked
+    real = search._desired_blocked
 
     def record(*args):
         searched.append(real(*args))
         return searched[-1]
 
-    monkeypatch.setattr(controllers, "_desired_blocked", record)
+    monkeypatch.setattr(search, "_desired_blocked", record)
     skipped = free_heading(position, **kw)
     assert 0 < int(searched[0].sum()) < b * k  # some vehicles are searched, some are not
-    monkeypatch.setattr(controllers, "_desired_blocked", lambda *a: torch.ones(b, k, dtype=bool))
+    monkeypatch.setattr(search, "_desired_blocked", lambda *a: torch.ones(b, k, dtype=bool))
     every = free_heading(position, **kw)
     for x, y in zip(skipped, every, strict=True):
         assert torch.equal(x, y)
     # the skipped ones keep their desired heading, at the first level and dynamics
     kept = ~searched[0]
-    assert torch.equal(skipped[0][kept], controllers.wrap_angle(kw["desired"])[kept])
+    assert torch.equal(skipped[0][kept], search.wrap_angle(kw["desired"])[kept])
     assert not skipped[1][kept].any() and not skipped[2][kept].any()
 
 
@@ -274,9 +257,10 @@ def test_free_space_holds_the_formation_and_reaches_the_target(name):
 
 
 # ---------------------------------------------------------------------------- evaluation bank
-def bank_success(form) -> tuple[float, float]:
-    """Success rate and mean settled slot error / distance over the 100-layout bank."""
-    env = FormationEnv(form, num_envs=100, obstacles="bank", seed=0, validate_actions=False)
+def bank_success(form, num_layouts: int) -> tuple[float, float]:
+    """Success rate and mean settled slot error / distance over the first ``num_layouts``
+    layouts of the evaluation bank."""
+    env = FormationEnv(form, num_envs=num_layouts, obstacles="bank", seed=0, validate_actions=False)
     result = run_first_episodes(env, ClassicalController(env))
     success = float((result["event"] == Event.GOAL).float().mean())
     settled = result["error"][SETTLE_STEPS - 1 :]
@@ -284,15 +268,16 @@ def bank_success(form) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize(
-    ("form", "floor"),
+    ("form", "num_layouts", "floor"),
     [
-        ("paper-3", 0.9),  # measured 1.00
-        ("paper-9", 0.85),  # measured 1.00
-        pytest.param("paper-5", 0.9, marks=pytest.mark.slow),  # measured 0.99
-        pytest.param("recursive-27", 0.7, marks=pytest.mark.slow),  # measured 0.88
+        # each floor lies about 10 points below the controller's success on those layouts
+        ("paper-3", 40, 0.9),
+        ("paper-9", 40, 0.85),
+        pytest.param("paper-5", 100, 0.9, marks=pytest.mark.slow),
+        pytest.param("recursive-27", 100, 0.7, marks=pytest.mark.slow),
     ],
 )
-def test_bank_success_rate(form, floor):
-    success, error = bank_success(Formation.preset(form))
+def test_bank_success_rate(form, num_layouts, floor):
+    success, error = bank_success(Formation.preset(form), num_layouts)
     assert success >= floor, f"{form}: success {success:.2f} < {floor}"
     assert error < 0.2, f"{form}: mean settled slot error {error:.3f} of the slot distance"

@@ -3,15 +3,18 @@
 1. Every ```python block of ``docs/*.md`` runs: the blocks of one page in order, in one
    namespace, in a temporary working directory (a block preceded by a ``<!-- skip-test -->``
    line is left out; use that sparingly).
-2. The tables that restate the code are complete and their defaults right: every
-   ``EnvConfig`` field (``docs/task.md``) and every key of ``recipes/ddpg_formation.yaml``
-   (``docs/training.md``); the quickstart's install commands are the README's.
-3. The site builds with ``sphinx-build -W --keep-going`` (skipped without Sphinx), as CI does.
+2. The tables that restate the code are complete and their defaults right: every field of
+   every ``EnvConfig`` group and the observation-feature and reward-term tables
+   (``docs/task.md``), every key of ``recipes/ddpg_formation.yaml`` (``docs/training.md``); the
+   quickstart's install commands are the README's.
+3. The site builds with ``sphinx-build -W --keep-going`` (skipped without Sphinx), as CI does,
+   and no built page shows leftover directive markup to a reader.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import html
 import math
 import re
 import subprocess
@@ -22,6 +25,9 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+
+from formation.config import GROUPS
+from formation.sim import features, rewards
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -192,20 +198,34 @@ def _same(a, b) -> bool:
     return a == b and type(a) is type(b)
 
 
-def test_envconfig_table_lists_every_field_with_its_default():
-    from formation import EnvConfig
-
-    rows = table_after(DOCS / "task.md", "<!-- envconfig-table -->")
-    fields = {f.name: getattr(EnvConfig(), f.name) for f in dataclasses.fields(EnvConfig)}
+@pytest.mark.parametrize("group", list(GROUPS))
+def test_envconfig_tables_list_every_field_with_its_default(group):
+    rows = table_after(DOCS / "task.md", f"<!-- envconfig-table: {group} -->")
+    instance = GROUPS[group]()
+    fields = {f.name: getattr(instance, f.name) for f in dataclasses.fields(instance)}
     missing = sorted(set(fields) - set(rows))
     unknown = sorted(set(rows) - set(fields))
-    assert not missing, f"docs/task.md 'All parameters' lacks EnvConfig field(s) {missing}"
-    assert not unknown, f"docs/task.md 'All parameters' lists unknown field(s) {unknown}"
+    assert not missing, f"docs/task.md's {group} table lacks field(s) {missing}"
+    assert not unknown, f"docs/task.md's {group} table lists unknown field(s) {unknown}"
     for name, text in rows.items():
         documented = eval(text, {"math": math})  # noqa: S307 - our own docs
         assert _same(documented, fields[name]), (
-            f"docs/task.md: {name} is documented as {text}, the default is {fields[name]!r}"
+            f"docs/task.md: {group}.{name} is documented as {text}, the default is {fields[name]!r}"
         )
+
+
+@pytest.mark.parametrize("group", ["leader", "followers"])
+@pytest.mark.parametrize("module", [features, rewards], ids=["features", "rewards"])
+def test_feature_and_term_tables_are_the_declarations(module, group):
+    """docs/task.md's observation and reward tables are written from the registries."""
+    name = module.__name__.rsplit(".", 1)[-1]
+    lines = (DOCS / "task.md").read_text(encoding="utf-8").splitlines()
+    start = lines.index(f"<!-- {name}-table: {group} -->") + 1
+    end = next(i for i in range(start, len(lines)) if not lines[i].startswith("|"))
+    assert "\n".join(lines[start:end]) + "\n" == module.markdown_table(group), (
+        f"docs/task.md's {name} table of the {group} is not the declarations': paste "
+        f"formation.sim.{name}.markdown_table({group!r}) after its marker"
+    )
 
 
 def _flatten(node: dict, prefix: str = "") -> dict[str, object]:
@@ -280,3 +300,40 @@ def test_sphinx_build_has_no_warning(tmp_path):
         f"sphinx-build failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
     )
     assert (tmp_path / "html" / "index.html").is_file()
+    stray = stray_markup(tmp_path / "html")
+    assert not stray, "markup a reader would see on the built pages:\n" + "\n".join(stray)
+
+
+_STRAY = re.compile(
+    r"```\{|:(width|align|alt|height|scale|name|class|caption|maxdepth|language):"
+    r"|\{(ref|doc|class|func|meth|mod|data|attr)\}`|<!--"
+)
+
+
+def stray_markup(html_dir: Path) -> list[str]:
+    """Leftover MyST/Sphinx markup in the text a reader sees, per built page (code blocks
+    excluded: they may show markup on purpose)."""
+    hits = []
+    for page in sorted(html_dir.rglob("*.html")):
+        if "_modules" in page.parts or page.name in {"genindex.html", "search.html"}:
+            continue
+        body = page.read_text(encoding="utf-8").split("<article", 1)[-1]
+        body = body.split("</article>", 1)[0]
+        body = re.sub(r"<pre.*?</pre>", "", body, flags=re.S)
+        text = html.unescape(re.sub(r"<[^>]+>", "", body))
+        hits += [
+            f"{page.relative_to(html_dir)}: ...{text[max(0, m.start() - 50) : m.end() + 30]!r}"
+            for m in _STRAY.finditer(text)
+        ]
+    return hits
+
+
+def test_stray_markup_finds_a_broken_figure(tmp_path):
+    page = tmp_path / "page.html"
+    page.write_text(
+        "<article><p>layout 0 :width: 400px :align: center</p>"
+        "<pre>```{figure} x.png</pre></article>"
+    )
+    assert len(stray_markup(tmp_path)) == 2  # :width: and :align:, not the code block
+    page.write_text("<article><p>a figure</p></article>")
+    assert stray_markup(tmp_path) == []

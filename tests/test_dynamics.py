@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from formation.dynamics import unicycle_step, wrap_angle
+from formation.sim.dynamics import unicycle_step, wrap_angle
 
 
 def reference_step(x, y, psi, v, w, a, dt, vmin, vmax):
-    """A plain scalar implementation of SPEC.md §3, written independently of the torch one."""
+    """A plain scalar implementation of docs/task.md, *Vehicles and kinematics*, written
+    independently of the torch one."""
     v2 = min(max(v + a * dt, vmin), vmax)
     vbar = 0.5 * (v + v2)
     if abs(w) < 1e-9:

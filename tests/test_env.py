@@ -6,16 +6,11 @@ from tensordict import TensorDict
 from torchrl.envs import check_env_specs
 
 from formation import (
-    LEFT,
-    RIGHT,
-    EnvConfig,
     Event,
-    Follower,
     Formation,
     FormationEnv,
     FormationError,
 )
-from formation.geometry import push_out_of_discs
 
 
 def act(env, leader=0.0, followers=None):
@@ -77,7 +72,7 @@ def test_public_api_example():
     assert float(env.obstacles[..., 2].max()) == 0.0
 
 
-# ---------------------------------------------------------------- the termination table (SPEC §7)
+# ---------------------------------------------------------------- the termination table
 def test_leader_reaches_target():
     env = FormationEnv("paper-3", obstacles=[], target=(-200.0, -180.0))
     nxt = run_until_done(env, act(env))
@@ -197,209 +192,12 @@ def rollout(env, steps=60):
     return torch.stack(out, 1)
 
 
-def test_follower_slot_clearance_tracks_the_slot_pushed_out_of_a_sensed_disc():
-    slot = FormationEnv("paper-3", obstacles=[]).reset()["followers", "slot"][0, 0]
-    # a 3 m disc whose centre lies 1 m east and 1 m north of follower 0's slot
-    disc = (float(slot[0]) + 1.0, float(slot[1]) + 1.0, 3.0)
-    plain = FormationEnv("paper-3", obstacles=[disc])
-    pushed = FormationEnv(
-        "paper-3", obstacles=[disc], config=EnvConfig(follower_slot_clearance=2.0)
-    )
-    assert float(pushed.obstacles[0, 0, 2]) == 3.0  # the disc is active
-    td_plain, td = plain.reset(), pushed.reset()
-    for key in ("slot", "slot_error", "position"):  # what the metrics read: the formation's slot
-        assert torch.equal(td["followers", key], td_plain["followers", key])
-    leader = td["leader", "position"][0, 0]
-    d = float(torch.linalg.vector_norm(slot - leader))
-    # the tracked slot: south-west of the centre by 3 + vehicle_radius (1) + 2 = 6 m
-    tracked = torch.tensor([disc[0], disc[1]]) - 6.0 / math.sqrt(2.0)
-    position, heading = td["followers", "position"][0, 0], float(td["followers", "heading"][0, 0])
-    world = tracked - position
-    forward = world[0] * math.cos(heading) + world[1] * math.sin(heading)
-    left = -world[0] * math.sin(heading) + world[1] * math.cos(heading)
-    obs, obs_plain = td["followers", "observation"][0], td_plain["followers", "observation"][0]
-    assert torch.allclose(obs[0, :2], torch.stack((forward, left)) / d, atol=1e-5)
-    assert not torch.allclose(obs[0, :2], obs_plain[0, :2])
-    assert torch.equal(obs[1], obs_plain[1])  # follower 1's slot is clear of the disc
-    assert torch.equal(obs[0, 2:], obs_plain[0, 2:])
-    # the formation term pays the tracked slot's error, the metrics keep the slot's own
-    after = pushed.step(td.update(act(pushed)))["next", "followers"]
-    nxt = plain.step(td_plain.update(act(plain)))["next", "followers"]
-    formation, formation_plain = (
-        after["reward_terms", "formation"],
-        nxt["reward_terms", "formation"],
-    )
-    assert float(formation[0, 1]) == float(formation_plain[0, 1])
-    tracked_error = float(torch.linalg.vector_norm(after["observation"][0, 0, :2]))  # / d
-    assert float(formation[0, 0]) == pytest.approx(-tracked_error, abs=1e-5)
-    assert float(formation_plain[0, 0]) == pytest.approx(-float(nxt["slot_error"][0, 0]) / d)
-    assert float(formation[0, 0]) != pytest.approx(float(formation_plain[0, 0]), abs=1e-3)
-    assert torch.equal(after["slot_error"], nxt["slot_error"])
-    # across the parent's heading instead: the slot keeps its component along that heading
-    config = EnvConfig(follower_slot_clearance=2.0, follower_slot_push_across=True)
-    td = FormationEnv("paper-3", obstacles=[disc], config=config).reset()
-    angle = float(td["leader", "heading"][0, 0, 0]) + math.pi / 2
-    across = torch.tensor([math.cos(angle), math.sin(angle)])
-    tracked = push_out_of_discs(
-        slot.view(1, 1, 2), torch.tensor([[disc]]), 3.0, None, across.view(1, 1, 2)
-    )
-    world = tracked.view(2) - position
-    forward = world[0] * math.cos(heading) + world[1] * math.sin(heading)
-    left = -world[0] * math.sin(heading) + world[1] * math.cos(heading)
-    obs_across = td["followers", "observation"][0, 0, :2]
-    assert torch.allclose(obs_across, torch.stack((forward, left)) / d, atol=1e-5)
-    assert not torch.allclose(obs_across, obs[0, :2], atol=1e-3)
-    with pytest.raises(ValueError, match="follower_slot_clearance must be >= 0"):
-        EnvConfig(follower_slot_clearance=-1.0)
-    with pytest.raises(ValueError, match="follower_slot_push_across needs"):
-        EnvConfig(follower_slot_push_across=True)
-
-
-def test_follower_near_field_block_reads_the_gaps_to_discs_and_vehicles():
-    start = FormationEnv("paper-3", obstacles=[]).reset()["followers", "position"][0, 0]
-    disc = (float(start[0]) - 9.0, float(start[1]), 4.0)  # its surface 5 m west of follower 0
-    plain = FormationEnv("paper-3", obstacles=[disc])
-    near = FormationEnv(
-        "paper-3", obstacles=[disc], config=EnvConfig(follower_near_field_scale=8.0)
-    )
-    td_plain, td = plain.reset(), near.reset()
-    k, k2 = near.config.num_sensed_obstacles, near.config.num_sensed_neighbours
-    obs, obs_plain = td["followers", "observation"][0], td_plain["followers", "observation"][0]
-    assert obs.shape[-1] == obs_plain.shape[-1] + k + k2
-    assert torch.equal(obs[:, : obs_plain.shape[-1]], obs_plain)  # appended last
-    pos = torch.cat((td["leader", "position"][0], td["followers", "position"][0]))
-    r = near.config.vehicle_radius
-    for j in range(2):  # each follower: the disc, then its two nearest vehicles
-        p = pos[j + 1]
-        to_disc = float(torch.linalg.vector_norm(p - torch.tensor(disc[:2]))) - disc[2] - r
-        others = torch.linalg.vector_norm(pos - p, dim=-1)
-        others = others[torch.arange(3) != j + 1].sort().values - 2 * r
-        expected = [math.exp(-to_disc / 8.0), 0.0, 0.0, 0.0, *torch.exp(-others / 8.0).tolist()]
-        assert obs[j, -(k + k2) :].tolist() == pytest.approx(expected, abs=1e-5)
-    assert float(obs[0, -(k + k2)]) == pytest.approx(math.exp(-(5.0 - r) / 8.0), abs=1e-5)
-
-
-def test_slot_error_wide_scale_appends_the_error_in_metres_at_that_scale():
-    plain = FormationEnv("paper-5", num_envs=4, seed=2, slot_error_scale=2.0)
-    wide = FormationEnv(
-        "paper-5", num_envs=4, seed=2, slot_error_scale=2.0, slot_error_wide_scale=20.0
-    )
-    td_plain, td = plain.reset(), wide.reset()
-    for _ in range(5):  # full turns at full throttle, so that the errors grow
-        td = wide.step(td.update(act(wide, 1.0, [1.0, 1.0])))["next"]
-    obs = td["followers", "observation"]
-    error = obs[..., :2] * wide.slot_distance.view(1, -1, 1)  # body frame, m
-    assert torch.allclose(obs[..., -2:], torch.tanh(error / 20.0), atol=1e-6)
-    assert torch.allclose(obs[..., 29:31], torch.tanh(error / 2.0), atol=1e-6)
-    assert obs.shape[-1] == td_plain["followers", "observation"].shape[-1] + 2
-    assert float(error.abs().max()) > 20.0  # the wide features are not all saturated or zero
-    with pytest.raises(ValueError, match="slot_error_wide_scale must be >= 0"):
-        EnvConfig(slot_error_wide_scale=-2.0)
-
-
-def test_follower_slot_velocity_is_the_slots_motion_relative_to_the_follower():
-    env = FormationEnv("paper-9", num_envs=3, seed=4, follower_sees_slot_velocity=True)
-    td = env.reset()
-    # gentle constant turns at constant speeds: the slots move as the feature says
-    turns = torch.tensor([0.1, -0.05, 0.08, 0.0, -0.1, 0.06, 0.02, -0.03])
-    action = act(env, 0.2, torch.stack((turns, torch.zeros(8)), -1))
-    td = env.step(td.update(action))["next"]
-    before = env.formation_slots()
-    predicted = env.slot_velocity()
-    obs = td["followers", "observation"]
-    after_td = env.step(td.update(action))["next"]
-    moved = (env.formation_slots() - before) / env.config.dt  # m/s, world frame
-    # the step's mean velocity: the mean of the two ends' (the headings turn within a step)
-    assert torch.allclose((predicted + env.slot_velocity()) / 2, moved, atol=0.05)
-    assert not torch.allclose(predicted, env.slot_velocity(), atol=0.05)
-    heading, speed = td["followers", "heading"][..., 0], td["followers", "speed"][..., 0]
-    cos, sin = torch.cos(heading), torch.sin(heading)
-    rel = predicted - speed.unsqueeze(-1) * torch.stack((cos, sin), -1)
-    forward = rel[..., 0] * cos + rel[..., 1] * sin
-    left = -rel[..., 0] * sin + rel[..., 1] * cos
-    vmax = env.config.follower_max_speed
-    assert torch.allclose(obs[..., -2:], torch.stack((forward, left), -1) / vmax, atol=1e-5)
-    assert float(obs[..., -1].abs().max()) > 0.01  # the turns move the slots sideways
-    assert after_td["followers", "observation"].shape[-1] == obs.shape[-1]
-
-
-def test_slot_velocity_swing_cap_clips_only_the_turns_part_of_the_seen_slot_velocity():
-    """With the cap the seen slot velocity is the parent's velocity plus its turn's part clipped
-    to +-cap (m/s); the slots' true motion (env.slot_velocity) is unchanged."""
-    kwargs = dict(num_envs=3, seed=4, follower_sees_slot_velocity=True)
-    envs = [FormationEnv("paper-9", **kwargs, slot_velocity_swing_cap=c) for c in (0.0, 1.0)]
-    turns = torch.tensor([0.3, -0.2, 0.25, 0.0, -0.3, 0.15, 0.2, -0.1])
-    out = []
-    for env in envs:
-        td = env.reset()
-        action = act(env, 0.5, torch.stack((turns, torch.zeros(8)), -1))
-        out.append(env.step(td.update(action))["next"])
-    free, capped = envs
-    assert torch.equal(free.slot_velocity(), capped.slot_velocity())
-    parent = torch.cat((free.heading[:, :1], free.heading[:, 1:]), 1)[:, free.parent_index]
-    parent_speed = torch.cat((free.speed[:, :1], free.speed[:, 1:]), 1)[:, free.parent_index]
-    direction = torch.stack((torch.cos(parent), torch.sin(parent)), -1)
-    swing = free.slot_velocity() - parent_speed.unsqueeze(-1) * direction  # (B, N, 2) m/s
-    size = swing.norm(dim=-1, keepdim=True)
-    assert float(size.max()) > 1.5  # some slots swing faster than the cap
-    expected = parent_speed.unsqueeze(-1) * direction + swing * (1.0 / size.clamp_min(1.0))
-    heading, speed = free.heading[:, 1:], free.speed[:, 1:]
-    cos, sin = torch.cos(heading), torch.sin(heading)
-    rel = expected - speed.unsqueeze(-1) * torch.stack((cos, sin), -1)
-    seen = torch.stack(
-        (rel[..., 0] * cos + rel[..., 1] * sin, -rel[..., 0] * sin + rel[..., 1] * cos), -1
-    )
-    vmax = capped.config.follower_max_speed
-    obs_c, obs_f = out[1]["followers", "observation"], out[0]["followers", "observation"]
-    assert torch.allclose(obs_c[..., -2:], seen / vmax, atol=1e-5)
-    assert torch.equal(obs_c[..., :-2], obs_f[..., :-2])
-    with pytest.raises(ValueError, match="slot_velocity_swing_cap must be >= 0"):
-        EnvConfig(slot_velocity_swing_cap=-1.0)
-
-
 def _turn_rates(env, command):
     """Each follower's turn rate over one step from the start at +command, rad/s ``(B, N)``."""
     nxt = env.step(env.reset().update(act(env, 0.0, [command, 0.0])))["next"]
-    return (nxt["followers", "heading"][..., 0] - env.config.initial_heading) / env.config.dt
-
-
-def test_follower_parent_turn_speed_caps_only_followers_with_followers():
-    """paper-9 at +1 turn for every follower: l1 and l2 (children 20 m out) turn at 10 / 20 =
-    0.5 rad/s, the leaves at follower_max_turn_rate; a small command turns all alike (the cap
-    clips, it does not scale)."""
-    cfg = EnvConfig(follower_parent_turn_speed=10.0)
-    env = FormationEnv("paper-9", num_envs=3, obstacles=[], config=cfg)
-    full = cfg.follower_max_turn_rate
-    capped = torch.tensor([False, False, True, True, False, False, False, False])
-    rate = _turn_rates(env, 1.0)
-    torch.testing.assert_close(rate[:, capped], torch.full((3, 2), 0.5))
-    torch.testing.assert_close(rate[:, ~capped], torch.full((3, 6), full))
-    torch.testing.assert_close(_turn_rates(env, 0.3), torch.full((3, 8), 0.3 * full))
-    off = FormationEnv("paper-9", num_envs=3, obstacles=[])
-    torch.testing.assert_close(_turn_rates(off, 1.0), torch.full((3, 8), full))
-    with pytest.raises(ValueError, match="follower_parent_turn_speed must be >= 0"):
-        EnvConfig(follower_parent_turn_speed=-1.0)
-
-
-def test_follower_parent_turn_speed_follows_each_episodes_tree_and_scale():
-    """With a mix tree (every follower under the leader) and scaled formations, each env caps
-    the followers that have followers in its own tree, at 10 m/s over its own scaled reach."""
-    flat = Formation(
-        [Follower(f"g{i}", "leader", 20.0 + 5 * i, LEFT if i % 2 else RIGHT) for i in range(8)]
-    )
-    cfg = EnvConfig(
-        follower_parent_turn_speed=10.0, formation_scale_min=0.8, formation_scale_max=1.2
-    )
-    env = FormationEnv("paper-9", num_envs=16, config=cfg, mix=[flat], mix_share=0.5, seed=1)
-    rate = _turn_rates(env, 1.0)
-    p9 = (env.episode_parents() == env.parent_index).all(-1)  # (B,) envs that drew paper-9
-    assert 0 < int(p9.sum()) < 16
-    full = torch.full_like(rate, cfg.follower_max_turn_rate)
-    torch.testing.assert_close(rate[~p9], full[~p9])
-    reach = env._slot_distance[p9][:, 4]  # l1's first child's distance: 20 m x the scale
-    expect = torch.minimum(10.0 / reach, full[p9][:, 0])
-    torch.testing.assert_close(rate[p9][:, 2], expect)
-    torch.testing.assert_close(rate[p9][:, [0, 1, 4, 5, 6, 7]], full[p9][:, :6])
+    return (
+        nxt["followers", "heading"][..., 0] - env.config.vehicles.initial_heading
+    ) / env.config.world.dt
 
 
 def test_same_seed_same_rollout_and_global_rng_untouched():
@@ -455,7 +253,7 @@ def test_bank_layouts_are_fixed_and_shared():
 
 def test_large_formation_fits_the_map():
     env = FormationEnv(Formation.recursive(3), num_envs=2, obstacles="bank")
-    bound = env.config.map_half_size - env.config.start_margin
+    bound = env.config.world.map_half_size - env.config.world.start_margin
     assert float(env.starts.abs().max()) <= bound
     td = env.reset()
     assert not td["done"].any()
@@ -511,27 +309,3 @@ def test_slot_error_matches_slot():
     # start: the formation shrunk by 1/sqrt(2), so every error is d (1 - 1/sqrt(2))
     expected = env.slot_distance * (1 - 1 / math.sqrt(2))
     assert torch.allclose(td["followers", "slot_error"][0, :, 0], expected, atol=1e-3)
-
-
-def test_followers_see_the_walls_last():
-    """follower_sees_walls appends the wall block of the followers' own positions."""
-    from formation.observations import wall_features
-
-    plain = FormationEnv("paper-3", num_envs=3, seed=0)
-    check_env_specs(FormationEnv("paper-3", num_envs=3, follower_sees_walls=True), seed=1)
-    env = FormationEnv("paper-3", num_envs=3, seed=0, follower_sees_walls=True)
-    size = plain.observation_spec["followers", "observation"].shape[-1]
-    assert env.observation_spec["followers", "observation"].shape[-1] == size + 6
-    td = env.reset()
-    for _ in range(3):
-        td = env.step(td.update(act(env, 0.3, [0.5, -0.2])))["next"]
-    obs = td["followers", "observation"]
-    walls = wall_features(env.position[:, 1:], env.heading[:, 1:], env.config)
-    assert torch.equal(obs[..., size:], walls)
-    # the vehicles start near the south-west corner (-200, -200): both edges are in range
-    assert (obs[..., -2:] < 1).all()
-    # the other features are the plain env's, same seed and actions
-    td = plain.reset()
-    for _ in range(3):
-        td = plain.step(td.update(act(plain, 0.3, [0.5, -0.2])))["next"]
-    assert torch.equal(obs[..., :size], td["followers", "observation"])

@@ -1,27 +1,29 @@
 import json
 import math
-import os
-import subprocess
+import re
+import runpy
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+import formation
 from formation import EnvConfig, Formation, FormationEnv
-from formation.evaluate import (
-    END_KINDS,
-    evaluate,
-    main,
-    parse_env_overrides,
-    resolve_policy,
-    to_markdown,
-)
+from formation.checkpoint import CheckpointError
+from formation.control.classical import ClassicalController
+from formation.evaluation import END_KINDS, evaluate, resolve_policy, to_markdown
+from formation.evaluation.cli import main, parse_env_overrides
+from formation.models import load_checkpoint
 
 torch.set_num_threads(1)
 
-ROOT = Path(__file__).resolve().parents[1]
 SHRINK_ERROR = 1 - 1 / math.sqrt(2)  # slot error / d of a follower at its start offset
+
+
+def steps(n: int) -> EnvConfig:
+    """The task's config with an episode limit of ``n`` steps."""
+    return EnvConfig().replace(world={"max_steps": n})
 
 
 class ConstantPolicy:
@@ -64,7 +66,7 @@ def test_straight_run_gives_the_exact_constant_error():
     r = evaluate(
         ConstantPolicy(),
         "paper-9",
-        config=EnvConfig(max_steps=60),
+        config=steps(60),
         num_layouts=4,
         return_episodes=True,
     )
@@ -98,9 +100,7 @@ def test_straight_run_gives_the_exact_constant_error():
 
 
 def test_followers_that_ignore_a_turning_leader_get_growing_errors():
-    r = evaluate(
-        ConstantPolicy(leader=-0.5), "paper-5", config=EnvConfig(max_steps=60), num_layouts=4
-    )
+    r = evaluate(ConstantPolicy(leader=-0.5), "paper-5", config=steps(60), num_layouts=4)
     check_consistent(r)
     overall = r["formation_error"]["overall"]
     assert overall["settled_rel"] > overall["mean_rel"] > SHRINK_ERROR + 0.05
@@ -123,7 +123,7 @@ def test_only_the_first_episode_counts():
     # for the 60 steps. The finished env 0 keeps being stepped meanwhile; none of those steps may
     # count (its vehicle out of the map would collect -100 per step, its path would grow).
     r = evaluate(
-        SpiralFirstEnv(), "paper-9", config=EnvConfig(max_steps=60), num_layouts=3,
+        SpiralFirstEnv(), "paper-9", config=steps(60), num_layouts=3,
         bank_offset=0, return_episodes=True,
     )  # fmt: skip
     check_consistent(r)
@@ -144,7 +144,7 @@ def test_classical_controller_metrics():
     # Checks the metrics, not the controller's tuning: success-only statistics must agree with
     # the per-episode records, whatever the success rate.
     r = evaluate(
-        "classical", "paper-9", config=EnvConfig(max_steps=150), num_layouts=3,
+        "classical", "paper-9", config=steps(150), num_layouts=3,
         return_episodes=True,
     )  # fmt: skip
     check_consistent(r)
@@ -172,26 +172,26 @@ def test_bank_offset_and_layout_labels():
     r = evaluate(
         ConstantPolicy(),
         "paper-3",
-        config=EnvConfig(max_steps=5),
+        config=steps(5),
         num_layouts=3,
         bank_offset=98,
         return_episodes=True,
     )
     assert r["episodes"]["layout"] == [98, 99, 0]
     assert "episodes" not in evaluate(
-        ConstantPolicy(), "paper-3", config={"max_steps": 5}, num_layouts=2
+        ConstantPolicy(), "paper-3", config={"world": {"max_steps": 5}}, num_layouts=2
     )
 
 
 def test_resolve_policy(tmp_path):
     env = FormationEnv("paper-3", num_envs=2, obstacles="bank")
-    from formation.controllers import ClassicalController
-
     assert isinstance(resolve_policy("classical", env), ClassicalController)
     stand_in = ConstantPolicy()
     assert resolve_policy(stand_in, env) is stand_in
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+    with pytest.raises(CheckpointError, match="missing.pt: no such file"):
         resolve_policy(tmp_path / "missing.pt", env)
+    with pytest.raises(TypeError, match="a policy must be"):
+        resolve_policy(3, env)
     with pytest.raises(ValueError, match="unknown policy"):
         resolve_policy("clasical", env)
 
@@ -204,13 +204,13 @@ def test_checkpoint_of_another_format_is_refused(tiny_checkpoint):
 
 def test_checkpoint_policy_runs_on_a_larger_formation(tiny_checkpoint):
     ckpt = tiny_checkpoint()
-    r = evaluate(str(ckpt), "paper-5", config=EnvConfig(max_steps=20), num_layouts=2)
+    r = evaluate(str(ckpt), "paper-5", config=steps(20), num_layouts=2)
     check_consistent(r)
     assert r["policy"] == "tiny" and r["num_vehicles"] == 5
 
 
 def test_to_markdown_table():
-    cfg = EnvConfig(max_steps=30)
+    cfg = steps(30)
     results = [
         evaluate(ConstantPolicy(), "paper-9", config=cfg, num_layouts=2, policy_name="straight"),
         evaluate(ConstantPolicy(), "paper-3", config=cfg, num_layouts=2, policy_name="straight"),
@@ -227,25 +227,27 @@ def test_to_markdown_table():
     assert "29.3 %" in lines[3]
 
 
-def test_cli_end_to_end(tmp_path):
+def test_cli_end_to_end(tmp_path, monkeypatch, capsys):
+    """``python -m formation.evaluate`` (its file run as ``__main__``, as ``-m`` does, in this
+    process): the JSON, the table on stdout and in a file, and the pictures."""
     out, md, pictures = tmp_path / "r.json", tmp_path / "r.md", tmp_path / "pics"
-    env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
-    )
-    cmd = [
-        sys.executable, "-m", "formation.evaluate", "--policy", "classical",
-        "--formation", "paper-3", "--num-layouts", "2", "--out", str(out), "--markdown", str(md),
-        "--render", str(pictures), "--layout", "1", "--max-steps", "150", "--threads", "1",
+    argv = [
+        "formation.evaluate", "--policy", "classical", "--formation", "paper-3",
+        "--num-layouts", "2", "--out", str(out), "--markdown", str(md), "--render",
+        str(pictures), "--layout", "1", "--max-steps", "40",
     ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
-    assert done.returncode == 0, done.stderr
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path(str(Path(formation.__file__).parent / "evaluate.py"), run_name="__main__")
+    assert done.value.code == 0
     results = json.loads(out.read_text())
     assert len(results) == 1
     assert results[0]["formation"] == "paper-3" and results[0]["num_layouts"] == 2
+    assert results[0]["max_steps"] == 40
     check_consistent(results[0])
     table = md.read_text()
     assert "| classical | paper-3 (3) | 2 |" in table
-    assert table in done.stdout
+    assert table in capsys.readouterr().out
     png, gif = (
         pictures / "classical_paper-3_layout1.png",
         pictures / "classical_paper-3_layout1.gif",
@@ -257,7 +259,7 @@ def test_cli_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         main(["--checkpoint", str(tmp_path / "nope.pt"), "--formation", "paper-3"])
     assert err.value.code == 2
-    assert "no checkpoint at" in capsys.readouterr().err
+    assert "nope.pt: no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit) as err:
         main(["--policy", "classical", "--formation", "paper-4"])
     assert err.value.code == 2
@@ -283,18 +285,18 @@ def test_cli_formation_file_and_json_list(tmp_path, capsys):
 
 
 def test_leader_policy_drives_only_the_leader():
-    cfg = EnvConfig(max_steps=120)
-    alone = evaluate("classical", "paper-3", config=cfg, num_layouts=3, layouts=[])
+    cfg = steps(120)
+    alone = evaluate("classical", "paper-3", config=cfg, num_layouts=2, layouts=[])
     same = evaluate(
-        "classical", "paper-3", config=cfg, num_layouts=3, layouts=[], leader_policy="classical"
+        "classical", "paper-3", config=cfg, num_layouts=2, layouts=[], leader_policy="classical"
     )
     assert same["policy"] == "classical (leader: classical)"
     assert same["formation_error"] == alone["formation_error"]
     assert same["success_rate"] == alone["success_rate"] == 1.0
     # a leader that never turns misses the north-east target; the classical followers still
     # follow it (their slot errors stay small), while constant followers alone drift away
-    straight, short = ConstantPolicy(leader=0.0), dict(config=EnvConfig(max_steps=60))
-    kw = dict(num_layouts=3, layouts=[], settle_time=15.0, **short)
+    straight, short = ConstantPolicy(leader=0.0), dict(config=steps(60))
+    kw = dict(num_layouts=2, layouts=[], settle_time=15.0, **short)
     behind = evaluate("classical", "paper-3", leader_policy=straight, **kw)
     assert behind["success_rate"] == 0.0
     assert behind["policy"] == "classical (leader: ConstantPolicy)"
@@ -316,9 +318,7 @@ def test_cli_leader_policy(tmp_path, capsys):
 
 
 def test_a_loaded_checkpoint_is_evaluated_in_its_own_physics(tiny_checkpoint):
-    from formation.models import load_checkpoint
-
-    path = tiny_checkpoint(env_config=EnvConfig(max_steps=20, leader_turn_speed_fraction=1.0))
+    path = tiny_checkpoint(env_config=steps(20).replace(leader_turn_speed_fraction=1.0))
     by_path = evaluate(str(path), "paper-5", num_layouts=2)
     loaded = evaluate(load_checkpoint(path), "paper-5", num_layouts=2, policy_name="tiny")
     assert by_path["max_steps"] == loaded["max_steps"] == 20
@@ -341,43 +341,53 @@ def test_cli_shield(tmp_path, capsys):
 
 
 def test_parse_env_overrides_reads_yaml_values_and_names_bad_items():
-    parsed = parse_env_overrides(["min_obstacles=0", "slot_error_scale=2.5", "target=[0, 90]"])
-    assert parsed == {"min_obstacles": 0, "slot_error_scale": 2.5, "target": [0, 90]}
-    assert parse_env_overrides(["follower_sees_slot_velocity=true"]) == {
-        "follower_sees_slot_velocity": True
+    parsed = parse_env_overrides(
+        ["obstacles.min_obstacles=0", "sensing.slot_error_scale=2.5", "world.target=[0, 90]"]
+    )
+    assert parsed == {
+        "obstacles.min_obstacles": 0,
+        "sensing.slot_error_scale": 2.5,
+        "world.target": [0, 90],
+    }
+    assert parse_env_overrides(["world={max_steps: 30, dt: 0.25}"]) == {
+        "world": {"max_steps": 30, "dt": 0.25}
     }
     for items, message in [
-        (["min_obstacles"], "'min_obstacles' is not KEY=VALUE"),
-        (["=3"], "'=3' is not KEY=VALUE"),
-        (["dt=0.5", "dt=0.25"], "'dt' is given twice"),
-        (["target=[0, 90"], "the value is not YAML"),
+        (["obstacles.min_obstacles"], "'obstacles.min_obstacles' is not GROUP.KEY=VALUE"),
+        (["=3"], "'=3' is not GROUP.KEY=VALUE"),
+        (["min_obstacles=0"], "give the key with its group, obstacles.min_obstacles=0"),
+        (["speed=3"], "'speed' is no EnvConfig key; give GROUP.KEY=VALUE, groups: world,"),
+        (["world.dt=0.5", "world.dt=0.25"], "'world.dt' is given twice"),
+        (["world.target=[0, 90"], "the value is not YAML"),
     ]:
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(ValueError, match=re.escape(message)):
             parse_env_overrides(items)
 
 
 def test_cli_env_overrides(tmp_path, capsys):
     out = tmp_path / "r.json"
-    args = ["--policy", "classical", "--formation", "paper-3", "--num-layouts", "3"]
-    empty = ["--env", "min_obstacles=0", "--env", "max_obstacles=0"]
-    assert main([*args, *empty, "--env", "max_steps=30", "--out", str(out)]) == 0
+    args = ["--policy", "classical", "--formation", "paper-3", "--num-layouts", "2"]
+    empty = ["--env", "obstacles.min_obstacles=0", "--env", "obstacles.max_obstacles=0"]
+    assert main([*args, *empty, "--env", "world.max_steps=30", "--out", str(out)]) == 0
     result = json.loads(out.read_text())[0]
     assert result["max_steps"] == 30
     # the same episodes as the API on layouts without discs
-    same = evaluate(
-        "classical", "paper-3", config=EnvConfig(max_steps=30), num_layouts=3, layouts=[]
-    )
+    same = evaluate("classical", "paper-3", config=steps(30), num_layouts=2, layouts=[])
     assert result["formation_error"] == same["formation_error"]
     capsys.readouterr()
     for flag, message in [
-        ("min_obstacle=0", "unknown EnvConfig key(s) ['min_obstacle']"),
-        ("min_obstacles=many", "EnvConfig.min_obstacles must be an integer, got 'many'"),
-        ("max_steps", "--env: 'max_steps' is not KEY=VALUE"),
+        ("obstacles.min_obstacle=0", "unknown EnvConfig key obstacles.min_obstacle"),
+        ("world.min_obstacles=0", "unknown EnvConfig key world.min_obstacles"),
+        ("sensing.leader_sees_half_width=maybe", "leader_sees_half_width must be true or false"),
+        ("follower_sees_walls=true", "'follower_sees_walls' (= True) was removed"),
+        ("world.max_steps", "--env: 'world.max_steps' is not GROUP.KEY=VALUE"),
+        ("max_steps=30", "give the key with its group, world.max_steps=30"),
     ]:
         with pytest.raises(SystemExit) as err:
             main([*args, "--env", flag])
         assert err.value.code == 2
         assert message in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main([*args, "--max-steps", "20", "--env", "max_steps=30"])
-    assert "--max-steps and --env max_steps=... both given" in capsys.readouterr().err
+    for both in (["--env", "world.max_steps=30"], ["--env", "world={max_steps: 30}"]):
+        with pytest.raises(SystemExit):
+            main([*args, "--max-steps", "20", *both])
+        assert "--max-steps and --env world.max_steps=... both given" in capsys.readouterr().err

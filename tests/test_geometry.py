@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from formation.geometry import (
+from formation.sim.geometry import (
     closest_approach_distance,
     push_out_of_discs,
     segment_point_distance,

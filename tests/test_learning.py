@@ -9,13 +9,15 @@ import pytest
 import torch
 from test_recipe import run
 
-from formation import FormationEnv
-from formation.evaluate import evaluate
+from formation import EnvConfig, FormationEnv
+from formation.evaluation.harness import evaluate
 from formation.models import make_policy
 
 pytestmark = pytest.mark.slow
 
-EMPTY = {"min_obstacles": 0, "max_obstacles": 0}
+EMPTY = EnvConfig().replace(
+    obstacles={"min_obstacles": 0, "max_obstacles": 0}, sensing={"slot_error_scale": 2.0}
+)
 
 
 def test_ddpg_learns_an_obstacle_free_formation(tmp_path):
@@ -23,8 +25,8 @@ def test_ddpg_learns_an_obstacle_free_formation(tmp_path):
     run(
         f"output_dir={out}",
         "collector.total_frames=256000",
-        "+env.overrides.min_obstacles=0",
-        "+env.overrides.max_obstacles=0",
+        "+env.config.obstacles.min_obstacles=0",
+        "+env.config.obstacles.max_obstacles=0",
         "eval.interval_frames=64000",
         "eval.num_layouts_during_training=20",
         "eval.formations=[paper-3]",
@@ -37,7 +39,7 @@ def test_ddpg_learns_an_obstacle_free_formation(tmp_path):
     trained = json.loads((out / "results.json").read_text())[0]
 
     torch.manual_seed(0)
-    env = FormationEnv("paper-3", num_envs=20, **EMPTY, slot_error_scale=2.0)
+    env = FormationEnv("paper-3", num_envs=20, config=EMPTY)
     untrained = evaluate(make_policy(env), "paper-3", config=env.config, num_layouts=20)
 
     assert untrained["success_rate"] < 0.2

@@ -1,5 +1,5 @@
-"""formation.losses: DDPGLoss with the penalty on the actor's pre-tanh output; the fused soft
-update."""
+"""formation.training.losses: DDPGLoss with the penalty on the actor's pre-tanh output; the
+fused soft update."""
 
 import math
 
@@ -8,8 +8,8 @@ import torch
 from torchrl.objectives import SoftUpdate, ValueEstimators
 
 from formation import FormationEnv
-from formation.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 from formation.models import NetworkConfig, make_actor, make_critic
+from formation.training.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 
 NET = NetworkConfig(num_cells=16, depth=1)
 

@@ -4,14 +4,15 @@ import torch
 from PIL import Image
 
 from formation import Event, FormationEnv
-from formation.render import (
+from formation.evaluation.render import (
     animate,
     frame_count,
     plot_trajectories,
-    record_episode,
     render_env,
     render_frame,
 )
+from formation.evaluation.rollout import active_discs, record_episode
+from formation.sim.layouts import INACTIVE
 
 torch.set_num_threads(1)
 
@@ -124,3 +125,21 @@ def test_render_frame_shape_and_batching():
     view = render_env(env, index=0)
     assert view.shape == (480, 480, 3) and view.dtype == np.uint8
     assert (view != 255).any(axis=-1).mean() > 0.05  # axes, obstacles, vehicles drawn
+
+
+def test_record_episode_runs_a_checkpoint_in_its_own_physics(tiny_checkpoint, recipe_sensing):
+    """Without a config, a checkpoint's stored one (its observation layout, its episode limit),
+    training randomisation off."""
+    config = recipe_sensing.replace(world={"max_steps": 12}, randomization={"start_jitter": 0.5})
+    ep = record_episode(str(tiny_checkpoint(env_config=config)), {"formation": "paper-5"})
+    assert ep["positions"].shape[1] == 5 and ep["positions"].shape[0] <= 13
+    np.testing.assert_allclose(ep["positions"][0, 0], [-200.0, -200.0])
+    start = record_episode("classical", {"formation": "paper-5", "max_steps": 1})["positions"][0]
+    np.testing.assert_array_equal(ep["positions"][0], start)  # no start jitter drawn
+
+
+def test_active_discs_drop_the_padding():
+    pad = [INACTIVE, INACTIVE, 0.0]
+    discs = active_discs(torch.tensor([[[0.0, 0.0, 5.0], pad, [10.0, -20.0, 8.0]]]))
+    np.testing.assert_array_equal(discs, [[0.0, 0.0, 5.0], [10.0, -20.0, 8.0]])
+    assert active_discs(np.zeros((0, 3))).shape == (0, 3)

@@ -1,4 +1,4 @@
-"""The safety shield (formation/shield.py): it keeps safe actions, replaces the ones that
+"""The safety shield (formation/control/shield.py): it keeps safe actions, replaces the ones that
 would collide, and fails loudly on bad input."""
 
 import math
@@ -7,8 +7,17 @@ import pytest
 import torch
 
 from formation import EnvConfig, FormationEnv
-from formation.evaluate import evaluate
-from formation.shield import SafetyShield, check_shield_options, shielded
+from formation.control.shield import SafetyShield, check_shield_options, shielded, speed_limits
+from formation.evaluation.harness import evaluate
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is faster than several, and does not contend."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def straight(td):
@@ -31,18 +40,11 @@ def first_collision(env: FormationEnv, policy, steps: int) -> list[int]:
     return first.tolist()
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [
-        {},
-        {"leader_turn_speed_fraction": 1.0, "leader_turn_range_clips": True},
-        {"follower_parent_turn_speed": 20.0},
-        {"leader_turn_speed_fraction": 1.0, "leader_slot_accel": 5.0},
-    ],
-)
+@pytest.mark.parametrize("overrides", [{}, {"leader_turn_speed_fraction": 1.0}])
 def test_env_action_controls_are_the_controls_a_step_applies(overrides):
     """Each of 3 candidate actions along a trailing axis maps to what a step with that action
-    applies (the clipped, parent-capped and ramped turn ranges included)."""
+    applies (the formation-aware leader turn range included), within the speed limits that the
+    shield predicts with."""
     gen = torch.Generator().manual_seed(0)
     a_l = torch.rand(2, 1, 1, 3, generator=gen) * 2.4 - 1.2  # some beyond [-1, 1]
     a_f = torch.rand(2, 8, 2, 3, generator=gen) * 2.4 - 1.2
@@ -52,6 +54,7 @@ def test_env_action_controls_are_the_controls_a_step_applies(overrides):
     td = env.rand_step(env.reset())["next"]  # a non-zero last turn rate, for the ramp
     state = (env.position.clone(), env.heading.clone(), env.speed.clone(), env.turn_rate.clone())
     omega, acc = env.action_controls(turn, accel)
+    v_min, v_max = speed_limits(env.config.vehicles, env.num_vehicles)
     assert omega.shape == acc.shape == (2, 9, 3)
     for k in range(3):
         env.position, env.heading, env.speed, env.turn_rate = (x.clone() for x in state)
@@ -59,7 +62,7 @@ def test_env_action_controls_are_the_controls_a_step_applies(overrides):
         td.set(("followers", "action"), a_f[..., k].clamp(-1, 1))
         env.step(td)
         assert torch.equal(omega[..., k], env.turn_rate), k
-        expected = (state[2] + acc[..., k] * env.config.dt).clamp(env.v_min, env.v_max)
+        expected = (state[2] + acc[..., k] * env.config.world.dt).clamp(v_min, v_max)
         torch.testing.assert_close(env.speed, expected)
     assert torch.equal(acc[:, 0], torch.zeros(2, 3))  # the leader's speed is constant
 
@@ -79,13 +82,12 @@ def test_a_leader_heading_into_a_disc_turns_away():
     disc = [(-200.0, -140.0, 10.0)]  # its surface 50 m ahead of the leader's start
     env = FormationEnv("paper-3", num_envs=1, obstacles=disc, seed=0)
     assert first_collision(env, straight, 12)[0] >= 0  # straight on, it hits the disc
-    shielded = SafetyShield(straight, env, groups=("leader", "followers"))
-    assert first_collision(env, shielded, 12) == [-1]
+    assert first_collision(env, SafetyShield(straight, env), 12) == [-1]
 
 
 def test_a_follower_meeting_another_vehicle_head_on_evades():
     env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
-    shield = SafetyShield(straight, env, groups=("followers",))
+    shield = SafetyShield(straight, env)
     td = straight(env.reset())
     leader = td["leader", "position"][0, 0]
     # the first follower 25 m straight ahead of the leader, driving towards it at 10 m/s
@@ -95,20 +97,20 @@ def test_a_follower_meeting_another_vehicle_head_on_evades():
     own = shield.clearance(world, torch.tensor([0]), torch.tensor([1]), *[torch.zeros(1, 1)] * 2)
     assert own.item() < 0  # straight on, the two would touch
     out = shield.filter(td)
-    assert shield.last_override_count == 1
+    assert shield.last_override_count == 2  # the follower and the leader it drives at
     action = out["followers", "action"][0, 0]
     assert not torch.equal(action, torch.zeros(2))
     kept = shield.clearance(world, torch.tensor([0]), torch.tensor([1]), *action.view(2, 1, 1))
     assert kept.item() >= shield.margin
-    # the leader is not filtered here: it still drives straight on
-    assert torch.equal(out["leader", "action"], torch.zeros(1, 1, 1))
+    # the other follower, beside the leader and moving with it, keeps its action
+    assert torch.equal(out["followers", "action"][0, 1], torch.zeros(2))
 
 
 def test_the_leaders_horizon_grows_as_its_turn_range_shrinks():
     """A disc's surface 70 m ahead: a leader that turns at 0.071 rad/s (recursive-27's 140 m
     radius; 17 steps, 85 m, to turn 0.6 rad) must start turning now, one that turns at
     pi/6 rad/s (3 steps) need not yet."""
-    slow = EnvConfig(leader_turn_speed_fraction=1.0)  # (20 - 10 m/s) / R
+    slow = EnvConfig().replace(leader_turn_speed_fraction=1.0)  # (20 - 10 m/s) / R
     for formation, config, overridden in (
         ("recursive-27", slow, True),
         ("paper-3", EnvConfig(), False),
@@ -116,9 +118,8 @@ def test_the_leaders_horizon_grows_as_its_turn_range_shrinks():
         start = FormationEnv(formation, num_envs=1, obstacles=[], config=config).starts[0]
         disc = [(float(start[0]), float(start[1]) + 80.0, 10.0)]  # the leader heads north
         env = FormationEnv(formation, num_envs=1, obstacles=disc, config=config, seed=0)
-        shield = SafetyShield(straight, env, groups=("leader",))
-        shield(straight(env.reset()))
-        assert (shield.last_override_count == 1) is overridden, formation
+        turn = SafetyShield(straight, env)(straight(env.reset()))["leader", "action"]
+        assert (turn.abs().item() > 0) is overridden, formation
 
 
 def test_nan_actions_raise_instead_of_being_replaced():
@@ -141,8 +142,6 @@ def test_nan_actions_raise_instead_of_being_replaced():
         ({"leader_turn_angle": 0.0}, "leader_turn_angle must be a number > 0"),
         ({"margin": float("nan")}, "margin must be a finite number >= 0"),
         ({"turn_candidates": 1}, "turn_candidates must be an integer >= 2"),
-        ({"groups": ("leaders",)}, "groups must be a non-empty subset"),
-        ({"groups": ()}, "groups must be a non-empty subset"),
     ],
 )
 def test_bad_options_name_the_problem(options, message):
@@ -159,16 +158,15 @@ def test_shield_needs_the_formation_env():
 
 
 def test_evaluate_behind_the_shield_keeps_a_straight_driving_formation_off_the_discs():
-    plain = evaluate(straight, "paper-3", num_layouts=8, policy_name="straight")
-    shielded = evaluate(straight, "paper-3", num_layouts=8, shield={"margin": 2.0})
+    short = {"world": {"max_steps": 80}}  # 40 s: 400 m straight on, about to leave the map
+    plain = evaluate(straight, "paper-3", num_layouts=8, config=short, policy_name="straight")
+    shielded = evaluate(straight, "paper-3", num_layouts=8, config=short, shield={"margin": 2.0})
     assert shielded["policy"].endswith(" + shield")
     assert plain["end_rates"]["obstacle"] + plain["end_rates"]["route"] >= 0.25
     assert shielded["end_rates"]["obstacle"] + shielded["end_rates"]["route"] == 0.0
-    # (its 1.5-s horizon does not see the map's edge in time to turn away from it head-on:
-    # these episodes then end off the map; docs/evaluation.md, "What the shield is not")
 
 
-def test_finished_envs_and_unfiltered_groups_are_left_alone():
+def test_finished_envs_are_left_alone():
     disc = [(-200.0, -140.0, 10.0)]  # straight on, the leader would hit it within 5 s
     env = FormationEnv("paper-3", num_envs=2, obstacles=disc, seed=0)
     td = env.reset()
@@ -178,8 +176,6 @@ def test_finished_envs_and_unfiltered_groups_are_left_alone():
     shield = SafetyShield(straight, env)
     assert not torch.equal(shield(td.clone())["leader", "action"], torch.zeros(2, 1, 1))
     assert shield.last_override_count == 2  # both leaders turn away
-    followers_only = SafetyShield(straight, env, groups=("followers",))
-    assert torch.equal(followers_only(td.clone())["leader", "action"], torch.zeros(2, 1, 1))
     # env 0 done: only env 1's leader is filtered; all done: nothing is, and nothing fails
     td.set("done", torch.tensor([[True], [False]]))
     out = shield(td.clone())
@@ -188,12 +184,6 @@ def test_finished_envs_and_unfiltered_groups_are_left_alone():
     td.set("done", torch.ones(2, 1, dtype=torch.bool))
     shield(td.clone())
     assert shield.last_override_count == 0
-
-
-def test_a_ramped_leader_turn_is_refused():
-    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, leader_slot_accel=5.0)
-    with pytest.raises(ValueError, match="leader_slot_accel > 0"):
-        SafetyShield(straight, env)
 
 
 def test_evaluate_refuses_a_shield_that_is_not_options():

@@ -1,4 +1,4 @@
-"""Training-only options (randomised formations and starts, extra and follower-only obstacles)
+"""Training-only randomisation (formations, starts, the leader's width, follower-only obstacles)
 and the leader's reward terms."""
 
 import math
@@ -8,9 +8,18 @@ import torch
 
 from formation import FormationEnv
 from formation.config import EnvConfig
-from formation.tree import FormationError, as_formation
+from formation.sim.dynamics import leader_turn_range
+from formation.sim.formations import level_offsets
 
 RANDOM = dict(formation_scale_min=0.6, formation_scale_max=1.5, bearing_jitter=0.3)
+
+
+def _offsets(env):
+    """Every vehicle's offset from the leader in each env's current formation, north, m."""
+    heading = env.config.vehicles.initial_heading
+    return level_offsets(
+        env._slot_distance, env._slot_bearing, env.parent_index, env.formation.depth, heading
+    )
 
 
 def test_each_episode_draws_a_scaled_and_jittered_formation():
@@ -26,10 +35,13 @@ def test_each_episode_draws_a_scaled_and_jittered_formation():
     expected = env._slot_distance * (1 - 1 / math.sqrt(2))
     torch.testing.assert_close(td["followers", "slot_error"][..., 0], expected, atol=1e-4, rtol=0)
     # no two drawn slots closer than the formation's min_separation, everyone inside the map
-    offsets = env._offsets(env._slot_distance, env._slot_bearing)
+    offsets = _offsets(env)
     gap = torch.cdist(offsets, offsets) + torch.eye(env.num_vehicles) * 1e9
     assert float(gap.min()) >= env.formation.min_separation
-    assert float(env.position.abs().max()) < env.config.map_half_size - env.config.start_margin
+    assert (
+        float(env.position.abs().max())
+        < env.config.world.map_half_size - env.config.world.start_margin
+    )
     # the leader sees the half-width of its own episode's formation
     lateral = offsets[..., 0].abs().amax(-1)
     torch.testing.assert_close(env._half_width, lateral)
@@ -54,8 +66,10 @@ def test_default_config_keeps_the_formation_and_evaluation_turns_randomisation_o
     env = FormationEnv("paper-9", num_envs=4, seed=0)
     env.reset()
     assert torch.equal(env._slot_distance, env.slot_distance.expand(4, -1))
-    cfg = EnvConfig(**RANDOM)
-    assert cfg.randomizes_formation and not cfg.evaluation().randomizes_formation
+    cfg = EnvConfig().replace(**RANDOM)
+    assert (
+        cfg.randomization.draws_formations and not cfg.evaluation().randomization.draws_formations
+    )
     assert cfg.evaluation().replace(**RANDOM) == cfg
 
 
@@ -79,47 +93,26 @@ def test_start_jitter_moves_each_follower_within_its_disc_and_never_crowds():
     unmoved = torch.cdist(plain.position, plain.position) + torch.eye(env.num_vehicles) * 1e9
     floor = unmoved.amin((-1, -2)).clamp_max(env.formation.min_separation)
     assert bool((gap.amin((-1, -2)) >= floor).all())
-    assert float(env.position.abs().max()) < env.config.map_half_size - env.config.start_margin
+    assert (
+        float(env.position.abs().max())
+        < env.config.world.map_half_size - env.config.world.start_margin
+    )
     again = FormationEnv("paper-9", num_envs=256, seed=5, start_jitter=0.5, **RANDOM)
     again.reset()
     torch.testing.assert_close(again.position, env.position, rtol=0, atol=0)
-    cfg = EnvConfig(start_jitter=0.5)
-    assert cfg.randomizes_formation and cfg.evaluation().start_jitter == 0.0
+    cfg = EnvConfig().replace(start_jitter=0.5)
+    assert cfg.randomization.draws_formations and cfg.evaluation().randomization.start_jitter == 0.0
     with pytest.raises(ValueError, match="start_jitter"):
-        EnvConfig(start_jitter=1.5)
-
-
-def test_extra_training_obstacles_only_in_random_layouts():
-    from formation.scenario import INACTIVE, evaluation_bank, validation_bank
-
-    env = FormationEnv("paper-3", num_envs=200, seed=0, extra_training_obstacles=4)
-    env.reset()
-    active = (env.obstacles[..., 0] < INACTIVE).sum(-1)  # (B,)
-    assert env.obstacles.shape[1] == 12
-    assert int(active.min()) >= 7  # a disc is left out when none of its candidates fits
-    assert int(active.max()) == 12 and float(active.float().mean()) > 9.0
-    plain = FormationEnv("paper-3", num_envs=200, seed=0)
-    plain.reset()
-    assert (
-        float(active.float().mean())
-        > float((plain.obstacles[..., 0] < INACTIVE).sum(-1).float().mean()) + 3
-    )
-    # the banks, and what the evaluation and validation run on, never have them
-    cfg = EnvConfig(extra_training_obstacles=4)
-    assert torch.equal(evaluation_bank(cfg), evaluation_bank(EnvConfig()))
-    assert torch.equal(validation_bank(cfg, 10), validation_bank(EnvConfig(), 10))
-    assert cfg.evaluation().extra_training_obstacles == 0
-    with pytest.raises(ValueError, match="extra_training_obstacles"):
-        EnvConfig(extra_training_obstacles=-1)
+        EnvConfig().replace(start_jitter=1.5)
 
 
 def test_randomised_formations_need_random_layouts():
     with pytest.raises(ValueError, match="random obstacle layouts"):
         FormationEnv("paper-3", num_envs=2, obstacles="bank", **RANDOM)
     with pytest.raises(ValueError, match="formation_scale_min"):
-        EnvConfig(formation_scale_min=2.0, formation_scale_max=1.0)
+        EnvConfig().replace(formation_scale_min=2.0, formation_scale_max=1.0)
     with pytest.raises(ValueError, match="bearing_jitter"):
-        EnvConfig(bearing_jitter=-0.1)
+        EnvConfig().replace(bearing_jitter=-0.1)
 
 
 def test_leader_clearance_term():
@@ -143,25 +136,6 @@ def test_leader_clearance_term():
     assert float(free.step(td)["next", "leader", "reward_terms", "clearance"]) == 0.0
 
 
-def test_leader_turn_term_and_radius_observation():
-    env = FormationEnv(
-        "paper-9", num_envs=1, obstacles=[], seed=0, leader_turn_weight=0.2, leader_sees_radius=True
-    )
-    td = env.reset()
-    radius = math.hypot(42.43, 42.43)  # F3 / F6, the farthest slots
-    assert float(td["leader", "observation"][0, 0, -1]) == pytest.approx(radius / 100, abs=1e-3)
-    td["leader", "action"] = -torch.ones(1, 1, 1)  # full turn
-    td["followers", "action"] = torch.zeros(1, 8, 2)
-    out = env.step(td)["next"]
-    fraction = env.config.leader_max_turn_rate * radius / (20.0 - 10.0)
-    expected = -0.2 * (fraction - 1) ** 2
-    assert float(out["leader", "reward_terms", "turn"]) == pytest.approx(expected, rel=1e-3)
-    td = env.reset()
-    td["leader", "action"] = torch.zeros(1, 1, 1)  # straight on: no penalty
-    td["followers", "action"] = torch.zeros(1, 8, 2)
-    assert float(env.step(td)["next", "leader", "reward_terms", "turn"]) == 0.0
-
-
 @pytest.mark.parametrize(
     "preset, radius",
     [("paper-3", 20.0), ("paper-9", math.hypot(42.43, 42.43)), ("recursive-27", 140.0)],
@@ -176,10 +150,14 @@ def test_formation_aware_leader_turn_range(preset, radius):
         leader_sees_turn_range=True,
     )
     cfg = env.config
-    expected = min(max((0.8 * 20.0 - 10.0) / radius, cfg.leader_min_turn_range), math.pi / 6)
+    expected = min(
+        max((0.8 * 20.0 - 10.0) / radius, cfg.vehicles.leader_min_turn_range), math.pi / 6
+    )
     td = env.reset()
     seen = td["leader", "observation"][:, 0, -1]
-    assert torch.allclose(seen, torch.full((2,), expected / cfg.leader_max_turn_rate), atol=1e-4)
+    assert torch.allclose(
+        seen, torch.full((2,), expected / cfg.vehicles.leader_max_turn_rate), atol=1e-4
+    )
     td["leader", "action"] = torch.tensor([[[1.0]], [[-0.5]]])
     td["followers", "action"] = torch.zeros(2, env.num_followers, 2)
     env.step(td)
@@ -204,13 +182,15 @@ def test_turn_range_follows_each_randomised_formation():
 
 def test_turn_range_fraction_must_leave_a_speed_margin():
     with pytest.raises(ValueError, match="leader_turn_speed_fraction"):
-        EnvConfig(leader_turn_speed_fraction=0.5)  # 0.5 * 20 m/s is the leader's own speed
+        EnvConfig().replace(
+            leader_turn_speed_fraction=0.5
+        )  # 0.5 * 20 m/s is the leader's own speed
     with pytest.raises(ValueError, match="leader_min_turn_range"):
-        EnvConfig(leader_min_turn_range=0.0)
+        EnvConfig().replace(leader_min_turn_range=0.0)
 
 
 def test_classical_leader_drives_the_same_with_and_without_the_turn_range():
-    from formation.controllers import ClassicalController
+    from formation.control.classical import ClassicalController
 
     paths = []
     for fraction in (0.0, 1.0):
@@ -229,56 +209,12 @@ def test_classical_leader_drives_the_same_with_and_without_the_turn_range():
     assert torch.allclose(paths[0], paths[1], atol=1e-5)
 
 
-def test_leader_slot_accel_limits_the_change_of_turn_rate():
-    env = FormationEnv(
-        "paper-3",
-        num_envs=1,
-        obstacles=[],
-        seed=0,
-        leader_slot_accel=4.0,
-        leader_sees_turn_rate=True,
-    )
-    step = 4.0 / 20.0 * env.config.dt  # radius 20 m: 0.1 rad/s per step
-    td = env.reset()
-    assert float(td["leader", "observation"][0, 0, -1]) == 0.0
-    seen = []
-    for command in (1.0, 1.0, -1.0, 0.05):
-        td["leader", "action"] = torch.full((1, 1, 1), command)
-        td["followers", "action"] = torch.zeros(1, 2, 2)
-        td = env.step(td)["next"]
-        seen.append(float(env.turn_rate[0, 0]))
-        observed = float(td["leader", "observation"][0, 0, -1])
-        assert observed == pytest.approx(seen[-1] / env.config.leader_max_turn_rate, abs=1e-6)
-    # toward +range by one step at a time, then back, then straight to a command within reach
-    expected = [step, 2 * step, step, 0.05 * env.config.leader_max_turn_rate]
-    assert seen == pytest.approx(expected, abs=1e-6)
-
-
 def test_full_leader_steering_turns_only_the_steering_limits_off():
-    cfg = EnvConfig(
-        leader_turn_speed_fraction=1.0, leader_slot_accel=5.0, leader_sees_turn_rate=True
-    )
+    cfg = EnvConfig().replace(leader_turn_speed_fraction=1.0, leader_sees_turn_rate=True)
     plain = cfg.full_leader_steering()
-    assert plain.leader_turn_speed_fraction == 0.0 and plain.leader_slot_accel == 0.0
+    assert plain.vehicles.leader_turn_speed_fraction == 0.0
     # observations keep their size: a checkpoint's policy would still load on it
-    assert plain.leader_sees_turn_rate
-
-
-def test_turn_range_that_clips_keeps_small_commands_alike():
-    env = FormationEnv(
-        "paper-9",
-        num_envs=2,
-        obstacles=[],
-        seed=0,
-        leader_turn_speed_fraction=1.0,
-        leader_turn_range_clips=True,
-    )
-    full, limit = env.config.leader_max_turn_rate, 10.0 / math.hypot(42.43, 42.43)
-    td = env.reset()
-    td["leader", "action"] = torch.tensor([[[0.1]], [[-1.0]]])
-    td["followers", "action"] = torch.zeros(2, 8, 2)
-    env.step(td)
-    assert torch.allclose(env.turn_rate[:, 0], torch.tensor([0.1 * full, -limit]), atol=1e-4)
+    assert plain.sensing.leader_sees_turn_rate
 
 
 def test_leader_turn_change_term():
@@ -313,49 +249,19 @@ def test_leader_turn_change_fades_near_obstacles():
     assert close == 0.0  # inside the formation's clearance: turning is free
     mid, env = _reversal_penalty([(-200.0, -145.0, 8.0)], **weights)
     surface = torch.linalg.vector_norm(torch.tensor([-200.0, -145.0]) - env.position[0, 0]) - 8.0
-    clearance = env._half_width[0] + env.config.vehicle_radius + env.config.leader_clearance_margin
+    clearance = (
+        env._half_width[0]
+        + env.config.vehicles.vehicle_radius
+        + env.config.rewards.leader_clearance_margin
+    )
     expected = -0.5 * float(((surface - clearance) / 40.0).clamp(0.0, 1.0))
     assert -0.5 < mid < 0.0
     assert mid == pytest.approx(expected, abs=1e-5)
 
 
-def test_leader_turn_change_per_range_costs_the_same_per_unit_of_action():
-    # paper-9's radius gives the leader a turn range below leader_max_turn_rate; full left then
-    # full right is a change of 2 ranges: the whole weight per range, a fraction per limit
-    weights = dict(leader_turn_change_weight=0.5, leader_turn_speed_fraction=1.0)
-    per_range, env = _reversal_penalty([], "paper-9", leader_turn_change_per_range=True, **weights)
-    per_limit, _ = _reversal_penalty([], "paper-9", **weights)
-    share = float(env.turn_range[0, 0]) / env.config.leader_max_turn_rate
-    assert share < 0.5
-    assert per_range == pytest.approx(-0.5, abs=1e-5)
-    assert per_limit == pytest.approx(-0.5 * share**2, abs=1e-5)
-
-
-def test_leader_formation_term_is_its_followers_mean_formation_term():
-    def step(**overrides):
-        env = FormationEnv("paper-5", num_envs=3, seed=0, **overrides)
-        td = env.reset()
-        gen = torch.Generator().manual_seed(1)
-        td["leader", "action"] = torch.rand(3, 1, 1, generator=gen) * 2 - 1
-        td["followers", "action"] = torch.rand(3, 4, 2, generator=gen) * 2 - 1
-        return env.step(td)["next"]
-
-    weighted, plain = step(leader_formation_weight=2.5), step()
-    followers = weighted["followers", "reward_terms", "formation"][..., 0]  # (B, N)
-    assert (followers < 0).all()
-    leader = weighted["leader", "reward_terms", "formation"].view(-1)
-    assert torch.allclose(leader, 2.5 * followers.mean(-1))
-    assert (plain["leader", "reward_terms", "formation"] == 0).all()
-    # the term is part of the leader's reward, and the rest of its reward is unchanged
-    gap = weighted["leader", "reward"] - plain["leader", "reward"]
-    assert torch.allclose(gap.view(-1), leader, atol=1e-6)
-    with pytest.raises(ValueError, match="leader_formation_weight"):
-        FormationEnv("paper-3", num_envs=1, leader_formation_weight=-1.0)
-
-
 def _one_disc_env(index: int, disc: tuple[float, float, float]) -> FormationEnv:
     """paper-3, one follower-only disc per layout, every disc inactive but ``index``."""
-    from formation.scenario import INACTIVE
+    from formation.sim.layouts import INACTIVE
 
     env = FormationEnv("paper-3", num_envs=1, seed=0, follower_only_obstacles=1)
     env.reset()
@@ -375,8 +281,8 @@ def _zero_step(env: FormationEnv):
 
 
 def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
-    from formation.events import Event
-    from formation.scenario import INACTIVE
+    from formation.sim.events import Event
+    from formation.sim.layouts import INACTIVE
 
     env = FormationEnv("paper-3", num_envs=100, seed=0, follower_only_obstacles=3)
     env.reset()
@@ -385,9 +291,15 @@ def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
     # the banks (and so evaluation and validation) never have them
     bank = FormationEnv("paper-3", num_envs=2, obstacles="bank", follower_only_obstacles=3)
     assert bank.obstacles.shape[1] == 8 and bank._leader_blind is None
-    assert EnvConfig(follower_only_obstacles=3).evaluation().follower_only_obstacles == 0
+    assert (
+        EnvConfig()
+        .replace(follower_only_obstacles=3)
+        .evaluation()
+        .randomization.follower_only_obstacles
+        == 0
+    )
     with pytest.raises(ValueError, match="follower_only_obstacles"):
-        EnvConfig(follower_only_obstacles=-1)
+        EnvConfig().replace(follower_only_obstacles=-1)
 
     leader = _one_disc_env(0, (0.0, 0.0, 0.0)).position[0, 0]
     follower = _one_disc_env(0, (0.0, 0.0, 0.0)).position[0, 1]
@@ -422,33 +334,6 @@ def test_follower_only_obstacles_reach_the_followers_and_never_the_leader():
     assert int(regular["followers", "event"][0, 0, 0]) == Event.ROUTE and bool(regular["done"])
 
 
-def test_follower_clearance_term():
-    # a disc beside follower f1's start, on the side away from f2: only f1 is within 10 m of it
-    probe = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, leader_start=(0.0, -200.0))
-    f1, f2 = probe.reset()["followers", "position"][0]
-    away = (f1 - f2) / torch.linalg.vector_norm(f1 - f2)
-    disc = (*(f1 + 9.0 * away).tolist(), 3.0)
-    cfg = dict(leader_start=(0.0, -200.0), follower_clearance_weight=0.5)
-    env = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, **cfg)
-    env.reset()
-    out = _zero_step(env)
-    fx, fy = env.position[0, 1:, 0], env.position[0, 1:, 1]
-    gap = torch.hypot(fx - disc[0], fy - disc[1]) - disc[2] - env.config.vehicle_radius
-    expected = -0.5 * (1 - gap / 10.0).clamp(0.0, 1.0)
-    assert 0 < float(gap[0]) < 10.0 < float(gap[1])  # f1 within the band, f2 beyond it
-    term = out["followers", "reward_terms", "clearance"][0, :, 0]
-    torch.testing.assert_close(term, expected.to(term.dtype), atol=1e-4, rtol=0)
-    assert float(term[0]) < 0 and float(term[1]) == 0.0
-    # off by default: the term is there, and zero
-    off = FormationEnv("paper-3", num_envs=1, obstacles=[disc], seed=0, leader_start=(0.0, -200.0))
-    off.reset()
-    assert _zero_step(off)["followers", "reward_terms", "clearance"].abs().max() == 0
-    with pytest.raises(ValueError, match="follower_clearance_weight"):
-        EnvConfig(follower_clearance_weight=-1.0)
-    with pytest.raises(ValueError, match="follower_clearance_distance"):
-        EnvConfig(follower_clearance_distance=0.0)
-
-
 def test_follower_turn_change_term_and_turn_rate_observation():
     cfg = dict(follower_turn_change_weight=0.5, follower_sees_turn_rate=True)
     env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0, **cfg)
@@ -477,64 +362,14 @@ def test_follower_turn_change_term_and_turn_rate_observation():
     td["followers", "action"] = torch.ones(1, 2, 2)
     assert plain.step(td)["next", "followers", "reward_terms", "turn_change"].abs().max() == 0
     with pytest.raises(ValueError, match="follower_turn_change_weight"):
-        EnvConfig(follower_turn_change_weight=-1.0)
+        EnvConfig().replace(follower_turn_change_weight=-1.0)
 
 
 CHAIN = "recipes/formations/chain-3.yaml"
 
 
-def test_mix_formations_draw_a_tree_per_episode_and_follow_its_parents():
-    chain, tree = as_formation(CHAIN), as_formation("paper-3")
-    env = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
-    env.reset()
-    chained = env.episode_parents()[:, 1] == 1  # f2 follows f1
-    assert torch.equal(env.episode_parents()[:, 0], torch.zeros(400, dtype=torch.long))
-    assert env.trees == [tree, chain] and torch.equal(env.episode_trees(), chained.long())
-    assert 0.18 < float(chained.float().mean()) < 0.32
-    # each episode starts in its own tree, shrunk, inside the map; the leader sees its radius
-    cfg = env.config
-    for envs, t in ((chained, chain), (~chained, tree)):
-        start = torch.tensor(cfg.leader_start) + t.nominal_offsets() * cfg.start_scale
-        torch.testing.assert_close(env.position[envs], start.expand(int(envs.sum()), -1, -1))
-        torch.testing.assert_close(env._radius[envs], torch.full((int(envs.sum()),), t.radius()))
-    assert float(env.position.abs().max()) < cfg.map_half_size - cfg.start_margin
-    # after random steps the slots and the parent features follow each episode's own parents
-    td = env.reset()
-    for _ in range(10):
-        td = env.rand_step(td)["next"]
-    going = env.step_count > 0  # not reset in between
-    chained = env.episode_parents()[:, 1] == 1
-    assert torch.equal(env.episode_trees(), chained.long())
-    pos, heading = env.position, env.heading
-    for envs, t in ((chained & going, chain), (~chained & going, tree)):
-        torch.testing.assert_close(env.formation_slots()[envs], t.slots(pos, heading)[envs])
-    parent = torch.where(chained, heading[:, 1], heading[:, 0])
-    sin_heading_error = td["followers", "observation"][:, 1, 2]
-    torch.testing.assert_close(
-        sin_heading_error[going], torch.sin(parent - heading[:, 2])[going], atol=1e-5, rtol=0
-    )
-    # the same seed draws the same trees
-    again = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
-    again.reset()
-    first = FormationEnv("paper-3", num_envs=400, seed=0, mix=[CHAIN], mix_share=0.25)
-    first.reset()
-    assert torch.equal(again.episode_parents(), first.episode_parents())
-    plain = FormationEnv("paper-3", num_envs=4)
-    assert torch.equal(plain.episode_parents(), torch.zeros(4, 2, dtype=torch.long))
-    assert torch.equal(plain.episode_trees(), torch.zeros(4, dtype=torch.long))
-
-
-def test_mix_formations_are_checked():
-    with pytest.raises(FormationError, match="has 4 followers; every mix formation needs"):
-        FormationEnv("paper-3", mix=["paper-5"])
-    with pytest.raises(ValueError, match=r"mix_share must lie in \(0, 1\]"):
-        FormationEnv("paper-3", mix=[CHAIN], mix_share=0.0)
-    with pytest.raises(ValueError, match="mix formations need random obstacle layouts"):
-        FormationEnv("paper-3", mix=[CHAIN], obstacles="bank")
-
-
 def test_leader_width_scale_widens_what_the_leader_works_with_and_not_the_slots():
-    cfg = EnvConfig(
+    cfg = EnvConfig().replace(
         leader_width_scale_max=3.0, leader_sees_half_width=True, leader_turn_speed_fraction=1.0
     )
     env = FormationEnv("paper-3", num_envs=256, seed=0, config=cfg)
@@ -544,49 +379,12 @@ def test_leader_width_scale_widens_what_the_leader_works_with_and_not_the_slots(
     assert float(factor.min()) >= 1.0 and float(factor.max()) <= 3.0 and float(factor.std()) > 0.4
     torch.testing.assert_close(env._radius / tree.radius(), factor)  # one factor per episode
     torch.testing.assert_close(env._slot_distance, tree.distances.expand(256, -1))
-    torch.testing.assert_close(env._turn_range[:, 0], cfg.leader_turn_range(env._radius))
+    torch.testing.assert_close(env._turn_range[:, 0], leader_turn_range(cfg.vehicles, env._radius))
     seen = td["leader", "observation"][:, 0, -1]  # the half-width column, last here
-    torch.testing.assert_close(seen, env._half_width / cfg.sensing_range)
+    torch.testing.assert_close(seen, env._half_width / cfg.sensing.sensing_range)
     again = FormationEnv("paper-3", num_envs=256, seed=0, config=cfg)
     again.reset()
     assert torch.equal(again._half_width, env._half_width)
-    assert cfg.evaluation().leader_width_scale_max == 1.0
+    assert cfg.evaluation().randomization.leader_width_scale_max == 1.0
     with pytest.raises(ValueError, match="leader_width_scale_max must be >= 1"):
-        EnvConfig(leader_width_scale_max=0.5)
-
-
-def test_follower_only_discs_on_slot_paths_sit_on_a_followers_slot_line():
-    env = FormationEnv(
-        "paper-3",
-        num_envs=64,
-        seed=0,
-        follower_only_obstacles=6,
-        follower_only_on_paths=4,
-        formation_scale_min=0.6,
-        formation_scale_max=2.5,
-    )
-    env.reset()
-    cfg, start = env.config, env.starts[0]
-    line = env.target - start
-    unit = line / torch.linalg.vector_norm(line)
-    offsets = env._offsets(env._slot_distance, env._slot_bearing)[:, 1:]  # (B, N, 2), north
-    turn = float(torch.atan2(line[1], line[0])) - cfg.initial_heading
-    c, s = math.cos(turn), math.sin(turn)
-    facing = torch.stack(
-        (c * offsets[..., 0] - s * offsets[..., 1], s * offsets[..., 0] + c * offsets[..., 1]), -1
-    )
-    discs = env.obstacles[:, -6:]  # the follower-only discs, the moved ones first
-
-    def across(d):  # (B, F) the distance of each disc centre from the nearest slot line, m
-        rel = d[..., None, :2] - start - facing[:, None]  # (B, F, N, 2)
-        along = (rel * unit).sum(-1, keepdim=True)
-        return torch.linalg.vector_norm(rel - along * unit, dim=-1).amin(-1)
-
-    active = discs[..., 2] > 0
-    moved, free = discs[:, :4], discs[:, 4:]
-    assert bool((across(moved) <= moved[..., 2] + 1e-3)[active[:, :4]].all())
-    assert float((across(free) > free[..., 2])[active[:, 4:]].float().mean()) > 0.5
-    assert float(active[:, :4].float().mean()) > 0.9  # few cleared by the starts
-    assert cfg.evaluation().follower_only_on_paths == 0
-    with pytest.raises(ValueError, match="follower_only_on_paths <= follower_only_obstacles"):
-        EnvConfig(follower_only_obstacles=2, follower_only_on_paths=3)
+        EnvConfig().replace(leader_width_scale_max=0.5)

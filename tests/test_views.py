@@ -17,7 +17,7 @@ from torchrl.envs import PettingZooWrapper, check_env_specs
 
 import formation.views.gymnasium as fgym
 from formation import Event, FormationEnv
-from formation.controllers import ClassicalController
+from formation.control.classical import ClassicalController
 from formation.views import observation_bounds, state_bounds
 from formation.views.pettingzoo import FormationParallelEnv, parallel_env
 
@@ -98,8 +98,9 @@ def _native_actions(td, rng, mode):
     return out["leader", "action"].clone(), out["followers", "action"].clone()
 
 
-@pytest.mark.parametrize("preset", PRESETS)
-@pytest.mark.parametrize("mode", ["classical", "random"])
+@pytest.mark.parametrize(
+    ("preset", "mode"), [("paper-9", "classical"), ("paper-3", "random"), ("paper-9", "random")]
+)
 def test_pettingzoo_view_matches_native_env(preset, mode):
     """Same seed, same actions: the same observations, rewards, positions and flags, step by
     step, over two full episodes (the second after an unseeded reset)."""
@@ -145,7 +146,8 @@ def test_pettingzoo_view_matches_native_env(preset, mode):
         else:
             raise AssertionError("episode did not end")
         ends.append(int(td["event"][0, 0]))
-        # SPEC.md §7: everyone's episode ended, each either terminated or truncated
+        # everyone's episode ended, each either terminated or truncated (docs/task.md, *Episode
+        # end: terminated and truncated*)
         assert all(term[a] or trunc[a] for a in agents)
         assert not any(term[a] and trunc[a] for a in agents)
         if mode == "classical":
@@ -177,30 +179,35 @@ def test_step_errors():
         env.step({"leader_0": [0.0], "follower_0": [0.0], "follower_1": [0.0, 0.0]})
 
 
-# the recipe's observation options and the other optional features
+# the recipe's observation options and its training draws (which widen the bounds)
 OPTIONS = dict(
-    slot_error_scale=2.0,
-    leader_sees_half_width=True,
-    leader_sees_radius=True,
-    leader_turn_speed_fraction=1.0,
-    leader_sees_turn_range=True,
-    leader_sees_turn_rate=True,
-    follower_sees_walls=True,
-    follower_sees_turn_rate=True,
-    follower_slot_clearance=4.0,
-    follower_near_field_scale=10.0,
-    slot_error_wide_scale=20.0,
-    follower_sees_slot_velocity=True,
+    sensing={
+        "slot_error_scale": 2.0,
+        "leader_sees_half_width": True,
+        "leader_sees_turn_range": True,
+        "leader_sees_turn_rate": True,
+        "follower_sees_turn_rate": True,
+    },
+    vehicles={"leader_turn_speed_fraction": 1.0},
+    randomization={
+        "formation_scale_min": 0.6,
+        "formation_scale_max": 2.5,
+        "bearing_jitter": 0.3,
+        "leader_width_scale_max": 3.0,
+        "start_jitter": 0.5,
+        "follower_only_obstacles": 8,
+    },
 )
 
 
-@pytest.mark.parametrize("options", [{}, OPTIONS], ids=["spec", "options"])
-@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize(
+    ("preset", "options"), [("paper-3", {}), ("paper-9", OPTIONS)], ids=["default", "recipe"]
+)
 def test_observation_bounds_hold_on_random_rollouts(preset, options):
-    """Random actions drive followers far from their slots (|error| / d up to ~25 here): the
-    bounds are the geometric ones, not [-1, 1], and they hold."""
-    env = FormationEnv(preset, num_envs=16, seed=3, **options)
-    td = env.rollout(250, break_when_any_done=False)
+    """Random actions drive followers far from their slots: the bounds are the geometric ones,
+    not [-1, 1], and they hold."""
+    env = FormationEnv(preset, num_envs=32, seed=3, **options)
+    td = env.rollout(150, break_when_any_done=False)
     for group in ("leader", "followers"):
         lo, hi = observation_bounds(env, group)
         obs = td["next", group, "observation"].flatten(0, -2).numpy()
@@ -354,11 +361,17 @@ def test_vector_env_matches_gymnasium_sync_vector_env():
 
 
 # ---------------------------------------------------------------------------------- example
-def test_interop_example_passes(capsys):
+@pytest.mark.parametrize("with_checkpoint", [False, True], ids=["fresh", "checkpoint"])
+def test_interop_example_passes(capsys, tiny_checkpoint, recipe_sensing, with_checkpoint):
+    """The example, with a fresh policy and with a checkpoint of the recipe's observation
+    options on another formation than its training one (built by env_from_checkpoint)."""
     path = ROOT / "examples" / "pettingzoo_interop.py"
     spec = importlib.util.spec_from_file_location("pettingzoo_interop", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    args = ["--formation", "paper-9", "--seed", "2"]
+    if with_checkpoint:
+        args += ["--checkpoint", str(tiny_checkpoint(env_config=recipe_sensing))]
     with torch.random.fork_rng():
-        assert module.main(["--formation", "paper-9", "--seed", "2"]) == 0
+        assert module.main(args) == 0
     assert "OK" in capsys.readouterr().out

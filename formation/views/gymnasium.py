@@ -1,4 +1,4 @@
-"""Single-agent Gymnasium views of :class:`~formation.env.FormationEnv`, and their vector form.
+"""Single-agent Gymnasium views of :class:`~formation.sim.env.FormationEnv`, and their vector form.
 
 Importing this module registers (once)::
 
@@ -12,7 +12,8 @@ Importing this module registers (once)::
                                     least one follower, so the default is paper-3 with both
                                     followers driven by the classical controller (they follow
                                     the learning leader; a follower's collision truncates the
-                                    leader's episode, SPEC.md §7).
+                                    leader's episode: docs/task.md,
+                                    *Episode end: terminated and truncated*).
 
 Usage::
 
@@ -25,12 +26,13 @@ Usage::
 
     envs = gym.make_vec("formation/LeaderNavigation-v0", num_envs=64)  # one batched simulator
 
-Both views hold a :class:`~formation.env.FormationEnv` (``view.sim``) and a
-:class:`~formation.controllers.ClassicalController` for the scripted vehicles; the learner's
+Both views hold a :class:`~formation.sim.env.FormationEnv` (``view.sim``) and a
+:class:`~formation.control.classical.ClassicalController` for the scripted vehicles; the learner's
 entry of the controller's action is replaced by the given action before the env steps.
 ``reward``, ``terminated`` and ``truncated`` are the learning vehicle's own (its group's
 ``reward`` / ``terminated`` / ``truncated`` entry): a follower is terminated only by its own
-collision, and truncated when the episode ends for another reason (SPEC.md §7).
+collision, and truncated when the episode ends for another reason (docs/task.md, *Episode
+end: terminated and truncated*).
 
 Seeding: ``reset(seed=s)`` calls ``super().reset(seed=s)`` and seeds the simulator's own torch
 generator with ``view.torch_seed = self.np_random.integers(2**31)`` (the global RNG is never
@@ -55,7 +57,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from tensordict import TensorDict
 
-from formation.env import FormationEnv
+from formation.control.classical import ClassicalController
+from formation.sim.env import FormationEnv
 from formation.tree import LEFT, Follower, Formation
 from formation.views import observation_bounds
 
@@ -104,8 +107,6 @@ class _Task:
         self.group = "followers" if task == "follower" else "leader"
         self.index = int(follower) if task == "follower" else 0
         self.width = 2 if task == "follower" else 1
-        from formation.controllers import ClassicalController  # lazy: optional heavy import
-
         self.controller = ClassicalController(self.sim, **dict(controller_kwargs or {}))
         lo, hi = observation_bounds(self.sim, self.group)
         self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
@@ -153,11 +154,12 @@ class _Task:
 
 
 def _render(sim: FormationEnv, index: int, trail: list[np.ndarray] | None) -> np.ndarray:
-    from formation.render import render_env
+    # matplotlib is heavy to import: only when rendering
+    from formation.evaluation.render import render_env
 
     step = int(sim.step_count[index])
     history = None if not trail else np.stack(trail)
-    return render_env(sim, index, trail=history, title=f"t = {step * sim.config.dt:.1f} s")
+    return render_env(sim, index, trail=history, title=f"t = {step * sim.config.world.dt:.1f} s")
 
 
 class FormationGymEnv(gymnasium.Env):
@@ -168,10 +170,10 @@ class FormationGymEnv(gymnasium.Env):
         formation: a :class:`~formation.tree.Formation`, preset or file; default: a leader and
             one follower for ``"follower"``, ``"paper-3"`` for ``"leader"``.
         follower: index (in the ``followers`` group) of the learning follower.
-        obstacles, config, device: passed to :class:`~formation.env.FormationEnv`.
+        obstacles, config, device: passed to :class:`~formation.sim.env.FormationEnv`.
         **overrides: :class:`~formation.config.EnvConfig` fields (or ``bank_offset``), passed
             on too.
-        controller_kwargs: passed to :class:`~formation.controllers.ClassicalController`.
+        controller_kwargs: passed to :class:`~formation.control.classical.ClassicalController`.
         render_mode: ``None`` or ``"rgb_array"``.
     """
 
@@ -207,7 +209,7 @@ class FormationGymEnv(gymnasium.Env):
         self.observation_space = self._task.observation_space
         self.action_space = self._task.action_space
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.sim.config.dt}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.sim.config.world.dt}
         self.torch_seed: int | None = None
         self._td: TensorDict | None = None
         self._done = True
@@ -329,7 +331,7 @@ class FormationVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.sim.config.dt}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.sim.config.world.dt}
         self.torch_seed: int | None = None
         self._td: TensorDict | None = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)

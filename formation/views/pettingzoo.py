@@ -1,6 +1,6 @@
 """A PettingZoo ``ParallelEnv`` view of one formation.
 
-The view holds a :class:`~formation.env.FormationEnv` with ``num_envs=1`` (``view.sim``) and
+The view holds a :class:`~formation.sim.env.FormationEnv` with ``num_envs=1`` (``view.sim``) and
 translates between its TensorDicts and PettingZoo's per-agent dicts; nothing is simulated here.
 
 Agents: ``leader_0`` and ``follower_0`` ... ``follower_{N-1}``, where ``follower_i`` is entry
@@ -12,10 +12,11 @@ leader; ``view.vehicle_names`` maps agent to vehicle name).
   ``Box(-1, 1, (1,))`` for the leader (omega) and ``Box(-1, 1, (2,))`` for followers
   (omega, a), as in the native env.
 - ``terminations`` / ``truncations`` are the env's per-group ``terminated`` / ``truncated``
-  (SPEC.md §7): a vehicle is terminated only by its own event, every other vehicle of an episode
-  that ended is truncated. All vehicles end together, and then ``agents`` becomes ``[]``.
+  (docs/task.md, *Episode end: terminated and truncated*): a vehicle is terminated only by
+  its own event, every other vehicle of an episode that ended is truncated. All vehicles end
+  together, and then ``agents`` becomes ``[]``.
 - ``infos[agent]`` (flat, numeric, so that :class:`torchrl.envs.PettingZooWrapper` can keep
-  them): ``event`` (this vehicle's :class:`~formation.events.Event` code at this step),
+  them): ``event`` (this vehicle's :class:`~formation.sim.events.Event` code at this step),
   ``episode_event`` (the root code: what ended the episode, 0 while it runs), ``position``
   ``(2,)`` m, ``heading`` rad, ``speed`` m/s, ``reward_<term>`` for every reward term, and for
   followers ``slot_error`` (m).
@@ -39,13 +40,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from tensordict import TensorDict
 
-from formation.env import FormationEnv
+from formation.sim.env import FormationEnv
 from formation.views import observation_bounds, state_bounds, state_vector
 
 __all__ = ["FormationParallelEnv", "parallel_env", "LEADER", "FOLLOWER"]
@@ -57,16 +59,16 @@ FOLLOWER = "follower"
 
 
 class FormationParallelEnv(ParallelEnv):
-    """PettingZoo ``ParallelEnv`` over a single-formation :class:`~formation.env.FormationEnv`.
+    """PettingZoo ``ParallelEnv`` over a single-formation :class:`~formation.sim.env.FormationEnv`.
 
     Args:
         formation: a :class:`~formation.tree.Formation`, preset name or file (as for
-            :class:`~formation.env.FormationEnv`).
-        obstacles, seed, config, device: passed to :class:`~formation.env.FormationEnv`
+            :class:`~formation.sim.env.FormationEnv`).
+        obstacles, seed, config, device: passed to :class:`~formation.sim.env.FormationEnv`
             (``num_envs=1``).
         **overrides: :class:`~formation.config.EnvConfig` fields, passed on too.
         render_mode: ``None`` or ``"rgb_array"``.
-        env: an existing :class:`~formation.env.FormationEnv` with ``num_envs=1`` to view
+        env: an existing :class:`~formation.sim.env.FormationEnv` with ``num_envs=1`` to view
             instead of building one (then the other env arguments must be left out).
     """
 
@@ -108,7 +110,7 @@ class FormationParallelEnv(ParallelEnv):
             raise ValueError(f"the viewed FormationEnv must have num_envs=1, got {env.num_envs}")
         self.sim = env
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": 1.0 / env.config.dt}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / env.config.world.dt}
         n = env.num_followers
         self.possible_agents = [f"{LEADER}_0"] + [f"{FOLLOWER}_{i}" for i in range(n)]
         self.agents: list[str] = []
@@ -186,17 +188,18 @@ class FormationParallelEnv(ParallelEnv):
     def render(self):
         """An ``[H, W, 3]`` uint8 frame of the current state (``render_mode="rgb_array"``)."""
         if self.render_mode is None:
-            import gymnasium
-
             gymnasium.logger.warn(
                 "render() called without a render_mode; use render_mode='rgb_array'"
             )
             return None
-        from formation.render import render_env
+        # matplotlib is heavy to import: only when rendering
+        from formation.evaluation.render import render_env
 
         step = 0 if self._td is None else int(self._td["step_count"][0, 0])
         trail = np.stack(self._trail) if self._trail else None
-        return render_env(self.sim, 0, trail=trail, title=f"t = {step * self.sim.config.dt:.1f} s")
+        return render_env(
+            self.sim, 0, trail=trail, title=f"t = {step * self.sim.config.world.dt:.1f} s"
+        )
 
     def state(self) -> np.ndarray:
         """The global state: :func:`formation.views.state_vector` (every vehicle's pose)."""

@@ -1,4 +1,4 @@
-"""Batched unicycle kinematics (SPEC.md §3).
+"""Batched unicycle kinematics and control limits (docs/task.md, *Vehicles*).
 
 Every function works on tensors of any leading shape; the vehicle axis is just another
 dimension, so a formation of 3 and one of 300 run the same code.
@@ -10,7 +10,9 @@ import math
 
 import torch
 
-__all__ = ["wrap_angle", "unicycle_step"]
+from formation.config import Vehicles
+
+__all__ = ["wrap_angle", "unicycle_step", "leader_turn_range"]
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -57,3 +59,19 @@ def unicycle_step(
     direction = heading + half_turn
     step = torch.stack((chord * torch.cos(direction), chord * torch.sin(direction)), dim=-1)
     return position + step, wrap_angle(heading + turn_rate * dt), new_speed
+
+
+def leader_turn_range(vehicles: Vehicles, radius: torch.Tensor) -> torch.Tensor:
+    """The leader's turn rate at action +-1, rad/s, for formations of radius ``radius`` (m, any
+    shape): ``leader_max_turn_rate``, or with ``leader_turn_speed_fraction`` > 0
+    ``clamp((fraction * follower_max_speed - leader_speed) / radius, leader_min_turn_range,
+    leader_max_turn_rate)``, so that turning moves the farthest slot at most at that share of
+    the followers' top speed."""
+    full = torch.full_like(radius, vehicles.leader_max_turn_rate)
+    if vehicles.leader_turn_speed_fraction == 0:
+        return full
+    spare = (
+        vehicles.leader_turn_speed_fraction * vehicles.follower_max_speed - vehicles.leader_speed
+    )
+    aware = spare / radius.clamp_min(1e-6)
+    return aware.clamp(vehicles.leader_min_turn_range, vehicles.leader_max_turn_rate)

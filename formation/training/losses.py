@@ -9,7 +9,7 @@ ends (the recipe's ``loss.preactivation_weight.<group>``, docs/training.md).
 The penalty reads the pre-tanh output of the actor forward pass that ``DDPGLoss.loss_actor``
 already makes, so it costs no second forward pass. The same pass gives the action for the
 optional teacher term, ``teacher_weight × mean((action - teacher action)²)``, the teacher's
-action stored with each transition (``loss.teacher_weight``, :mod:`formation.teacher`).
+action stored with each transition (``loss.teacher_weight``, :mod:`formation.training.teacher`).
 """
 
 from __future__ import annotations

@@ -43,10 +43,9 @@ def sample_layouts(
     leader_start: torch.Tensor,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """Draws ``num`` random layouts at once (SPEC.md §2).
+    """Draws ``num`` random layouts at once (docs/task.md, *Obstacles*).
 
-    Each layout has between ``min_obstacles`` and ``max_obstacles`` (each plus
-    ``extra_training_obstacles``) discs of radius
+    Each layout has between ``min_obstacles`` and ``max_obstacles`` discs of radius
     ``[min_obstacle_radius, max_obstacle_radius]``, centres uniform over the map, none
     overlapping another (plus ``obstacle_gap``), none closer than ``start_clearance`` to the
     leader's start or ``target_clearance`` to the target (surface distances). Rejection sampling
@@ -59,38 +58,42 @@ def sample_layouts(
         leader_start: ``(2,)`` the leader's start, m.
 
     Returns:
-        ``(num, config.layout_size, 3)`` discs ``(x, y, r)``, inactive entries as described
+        ``(num, max_obstacles, 3)`` discs ``(x, y, r)``, inactive entries as described
         above.
     """
-    extra = config.extra_training_obstacles
-    m_max, t = config.layout_size, _CANDIDATES
+    m_max, t = config.obstacles.max_obstacles, _CANDIDATES
     layouts = _inactive((num, max(m_max, 1)), device)
     if m_max == 0 or num == 0:
         return layouts
     count = torch.randint(
-        config.min_obstacles + extra, m_max + 1, (num,), generator=generator, device=device
+        config.obstacles.min_obstacles, m_max + 1, (num,), generator=generator, device=device
     )
-    half = config.map_half_size
-    target = torch.tensor(config.target, device=device)
+    half = config.world.map_half_size
+    target = torch.tensor(config.world.target, device=device)
     start = leader_start.to(device)
     # All candidates at once (the same random stream as one draw per slot); the start and
     # target clearances do not depend on the other discs, so they are checked for all slots.
     u = torch.rand(m_max, num, t, 3, generator=generator, device=device)
     centres = (u[..., :2] * 2 - 1) * half  # (m, num, t, 2)
-    radii = config.min_obstacle_radius + u[..., 2] * (
-        config.max_obstacle_radius - config.min_obstacle_radius
+    radii = config.obstacles.min_obstacle_radius + u[..., 2] * (
+        config.obstacles.max_obstacle_radius - config.obstacles.min_obstacle_radius
     )
-    clear = torch.linalg.vector_norm(centres - start, dim=-1) > config.start_clearance + radii
-    clear &= torch.linalg.vector_norm(centres - target, dim=-1) > config.target_clearance + radii
+    clear = (
+        torch.linalg.vector_norm(centres - start, dim=-1) > config.obstacles.start_clearance + radii
+    )
+    clear &= (
+        torch.linalg.vector_norm(centres - target, dim=-1)
+        > config.obstacles.target_clearance + radii
+    )
     pick = torch.arange(num, device=device)
     for k in range(m_max):
         centre, radius, ok = centres[k], radii[k], clear[k]
         if k:
             placed = layouts[:, :k]  # (num, k, 3)
             gap = torch.linalg.vector_norm(centre.unsqueeze(2) - placed[:, None, :, :2], dim=-1)
-            ok = ok & (gap > radius.unsqueeze(2) + placed[:, None, :, 2] + config.obstacle_gap).all(
-                -1
-            )
+            ok = ok & (
+                gap > radius.unsqueeze(2) + placed[:, None, :, 2] + config.obstacles.obstacle_gap
+            ).all(-1)
         first = torch.argmax(ok.to(torch.int8), dim=1)  # first valid candidate (0 if none)
         accept = ok[pick, first] & (k < count)
         disc = torch.cat((centre[pick, first], radius[pick, first].unsqueeze(-1)), dim=-1)
@@ -104,8 +107,8 @@ VALIDATION_START = 100_000
 
 @functools.lru_cache(maxsize=8)
 def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
-    config = config.evaluation()  # never the training-only options (extra, follower-only discs)
-    start = torch.tensor(config.leader_start)
+    config = config.evaluation()  # never the training-only follower-only discs
+    start = torch.tensor(config.world.leader_start)
     layouts = []
     for i in range(first, first + size):
         # Layout i comes from seed 2*i+1; training generators are seeded with even numbers
@@ -116,7 +119,8 @@ def _bank(config: EnvConfig, first: int, size: int) -> torch.Tensor:
 
 
 def evaluation_bank(config: EnvConfig | None = None) -> torch.Tensor:
-    """The fixed evaluation layouts (SPEC.md §2), the same for every policy and formation.
+    """The fixed evaluation layouts (docs/task.md, *Obstacles*), the same for every policy and
+    formation.
 
     Layout ``i`` (``0 <= i < eval_bank_size``) is drawn alone from the seed ``2*i + 1`` with the
     paper's leader start, whatever formation is evaluated on it.
@@ -125,7 +129,7 @@ def evaluation_bank(config: EnvConfig | None = None) -> torch.Tensor:
         ``(eval_bank_size, max_obstacles, 3)`` a fresh copy (CPU).
     """
     config = config or EnvConfig()
-    return _bank(config, 0, config.eval_bank_size).clone()
+    return _bank(config, 0, config.obstacles.eval_bank_size).clone()
 
 
 def validation_bank(config: EnvConfig | None = None, size: int | None = None) -> torch.Tensor:
@@ -138,7 +142,7 @@ def validation_bank(config: EnvConfig | None = None, size: int | None = None) ->
         ``(size or eval_bank_size, max_obstacles, 3)`` a fresh copy (CPU).
     """
     config = config or EnvConfig()
-    return _bank(config, VALIDATION_START, size or config.eval_bank_size).clone()
+    return _bank(config, VALIDATION_START, size or config.obstacles.eval_bank_size).clone()
 
 
 def explicit_layout(
@@ -150,17 +154,25 @@ def explicit_layout(
         ``(max(len, 1), 3)``; an empty list gives one inactive disc (an empty map).
 
     Raises:
-        ValueError: a disc that is not three finite numbers, or a radius ``<= 0``.
+        ValueError: not a list of discs, a disc that is not three finite numbers, or a
+            radius ``<= 0``; the message names the disc.
     """
-    data = torch.as_tensor(obstacles, dtype=torch.float32) if len(obstacles) else None
+    try:
+        data = torch.as_tensor(obstacles, dtype=torch.float32) if len(obstacles) else None
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(
+            f"obstacles must be a list of (x, y, radius) discs of numbers, got {obstacles!r} "
+            f"({err})"
+        ) from None
     if data is None:
         return _inactive((1,))
     if data.ndim != 2 or data.shape[-1] != 3:
         raise ValueError(
             f"obstacles must be a list of (x, y, radius) discs, got shape {tuple(data.shape)}"
         )
-    if not torch.isfinite(data).all():
-        raise ValueError("obstacles must be finite numbers")
+    bad = torch.nonzero(~torch.isfinite(data).all(-1)).flatten()
+    if len(bad):
+        raise ValueError(f"obstacle {int(bad[0])} is not finite: {data[bad[0]].tolist()}")
     bad = torch.nonzero(data[:, 2] <= 0).flatten()
     if len(bad):
         raise ValueError(f"obstacle {int(bad[0])} has radius {float(data[bad[0], 2])} <= 0")
@@ -181,3 +193,43 @@ def clear_starts(layouts: torch.Tensor, starts: torch.Tensor, clearance: float) 
     gap = torch.cdist(layouts[..., :2], starts.to(layouts).expand(layouts.shape[0], -1, -1))
     blocked = (gap < layouts[..., 2:3] + clearance).any(-1, keepdim=True)
     return torch.where(blocked, _inactive(layouts.shape[:-1], layouts.device), layouts)
+
+
+def fixed_layouts(
+    obstacles: str | Sequence[Sequence[float]] | torch.Tensor,
+    config: EnvConfig,
+    b: int,
+    starts: torch.Tensor,
+    bank_offset: int,
+    clearance: float,
+) -> torch.Tensor:
+    """The layouts of ``b`` envs whose obstacles do not change between episodes, ``(b, M, 3)``.
+
+    Args:
+        obstacles: ``"bank"`` (env ``i`` gets bank layout ``(bank_offset + i) % size``),
+            ``"validation"``, a list of discs ``(x, y, radius)`` for every env, or a tensor
+            ``(b, M, 3)`` of per-env layouts, m.
+        config: the env's config.
+        b: number of envs.
+        starts: ``(n, 2)`` the vehicles' starts, m: bank discs within ``clearance`` of one are
+            deactivated.
+    """
+    cfg = config
+    if isinstance(obstacles, str):
+        if obstacles not in ("bank", "validation"):
+            raise ValueError(
+                "obstacles must be None, 'bank', 'validation', a list or a tensor, "
+                f"got {obstacles!r}"
+            )
+        bank = evaluation_bank(cfg) if obstacles == "bank" else validation_bank(cfg)
+        index = (torch.arange(b) + int(bank_offset)) % bank.shape[0]
+        layouts = clear_starts(bank[index], starts, clearance)
+    elif isinstance(obstacles, torch.Tensor) and obstacles.ndim == 3:
+        if obstacles.shape[0] != b or obstacles.shape[-1] != 3:
+            raise ValueError(
+                f"per-env obstacles must have shape ({b}, M, 3), got {tuple(obstacles.shape)}"
+            )
+        layouts = torch.stack([explicit_layout(o, cfg) for o in obstacles.cpu()])
+    else:
+        layouts = explicit_layout(obstacles, cfg).expand(b, -1, -1)
+    return layouts

@@ -11,11 +11,12 @@ stays clear, or the clearest when none does. Each vehicle decides on what it sen
 another vehicle's action, so execution stays distributed; the policy's weights are untouched.
 
 The checks use the env's own kinematics and action mapping
-(:meth:`~formation.env.FormationEnv.action_controls`, :func:`~formation.dynamics.unicycle_step`)
-and its collision geometry: a contact is a disc surface nearer than ``vehicle_radius``, a
-vehicle nearer than twice that, or a position beyond ``map_half_size - vehicle_radius``, on the
-chords between the predicted states as well as at them. Candidates, vehicles and envs are tensor
-dimensions; the only loop runs over the ``horizon_steps`` steps.
+(:meth:`~formation.sim.env.FormationEnv.action_controls`,
+:func:`~formation.sim.dynamics.unicycle_step`) and its collision geometry (``docs/task.md``,
+*Collisions*): a contact is a disc surface nearer than ``vehicle_radius``, a vehicle nearer
+than twice that, or a position beyond ``map_half_size - vehicle_radius``, on the chords between
+the predicted states as well as at them. Candidates, vehicles and envs are tensor dimensions;
+the only loop runs over the ``horizon_steps`` steps.
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ from collections.abc import Mapping
 import torch
 from tensordict import TensorDictBase
 
-from formation.dynamics import unicycle_step
-from formation.env import FormationEnv
-from formation.geometry import (
+from formation.config import Vehicles
+from formation.sim.dynamics import unicycle_step
+from formation.sim.env import FormationEnv
+from formation.sim.geometry import (
     closest_approach_distance_sq,
     planar_norm,
     segment_point_distance_sq,
@@ -43,12 +45,11 @@ def check_shield_options(
     leader_turn_angle: float = 0.6,
     margin: float = 1.0,
     turn_candidates: int = 9,
-    groups=("leader", "followers"),
 ) -> dict:
     """The :class:`SafetyShield` options, checked (its arguments but the policy and the env).
 
     Returns:
-        The options as a dict (``groups`` a tuple).
+        The options as a dict.
 
     Raises:
         ValueError: naming the first bad option.
@@ -68,29 +69,32 @@ def check_shield_options(
         raise ValueError(f"margin must be a finite number >= 0 (m), got {margin!r}")
     if not is_int(turn_candidates) or turn_candidates < 2:
         raise ValueError(f"turn_candidates must be an integer >= 2, got {turn_candidates!r}")
-    groups = tuple(groups) if not isinstance(groups, str) else (groups,)
-    if not groups or any(g not in SafetyShield.GROUPS for g in groups):
-        raise ValueError(
-            f"groups must be a non-empty subset of {SafetyShield.GROUPS}, got {groups!r}"
-        )
     return {
         "horizon_steps": horizon_steps,
         "leader_turn_angle": float(leader_turn_angle),
         "margin": float(margin),
         "turn_candidates": turn_candidates,
-        "groups": groups,
     }
 
 
+def speed_limits(vehicles: Vehicles, n: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(n,)`` each vehicle's least and greatest speed, m/s, the leader first (its speed is
+    constant): the env's clip of a step's speed (``docs/task.md``, *Vehicles and kinematics*)."""
+    v_min = torch.full((n,), vehicles.follower_min_speed, device=device)
+    v_max = torch.full((n,), vehicles.follower_max_speed, device=device)
+    v_min[0] = v_max[0] = vehicles.leader_speed
+    return v_min, v_max
+
+
 class SafetyShield:
-    """Wraps a policy ``td -> td`` of a :class:`~formation.env.FormationEnv` so that its actions
+    """Wraps a policy ``td -> td`` of a :class:`~formation.sim.env.FormationEnv` so that its actions
     pass the shield described in the module docstring.
 
     Args:
         policy: writes ``("leader", "action")`` ``[B, 1, 1]`` and ``("followers", "action")``
             ``[B, N, 2]`` into the env's output TensorDict.
         env: the env the policy drives (its obstacles, turn ranges, speed limits and config).
-        horizon_steps: steps of ``env.config.dt`` over which each candidate is held, >= 1.
+        horizon_steps: steps of ``env.config.world.dt`` over which each candidate is held, >= 1.
         leader_turn_angle: the leader holds its candidates long enough to turn this far at
             its turn range, rad, > 0 (at least ``horizon_steps``; its turn range shrinks with
             its formation's radius, and so does how fast it can turn away); beyond
@@ -98,17 +102,12 @@ class SafetyShield:
             a predicted arrival at the target.
         margin: the clearance a candidate must keep beyond contact, m, >= 0.
         turn_candidates: turn actions evenly spread over [-1, 1], >= 2 (an odd count holds 0).
-        groups: the groups whose actions are filtered (``"leader"``, ``"followers"``); the
-            others act as their policy says (and are still seen as moving vehicles).
 
     Raises:
-        ValueError: a bad argument, an env with ``leader_slot_accel > 0`` (its leader's turn
-            rate ramps over the horizon, which the shield does not predict), or (when called) a
-            NaN or infinite action from the policy, which the shield would otherwise replace
-            silently.
+        TypeError: ``env`` is not a FormationEnv.
+        ValueError: a bad argument, or (when called) a NaN or infinite action from the policy,
+            which the shield would otherwise replace silently.
     """
-
-    GROUPS = ("leader", "followers")
 
     def __init__(
         self,
@@ -119,30 +118,20 @@ class SafetyShield:
         leader_turn_angle: float = 0.6,
         margin: float = 1.0,
         turn_candidates: int = 9,
-        groups: tuple[str, ...] = ("leader", "followers"),
     ) -> None:
         if not isinstance(env, FormationEnv):
             raise TypeError(f"the shield needs the FormationEnv it filters for, got {env!r}")
-        if env.config.leader_slot_accel > 0:
-            raise ValueError(
-                "the shield holds each candidate's turn rate over its horizon; with "
-                "leader_slot_accel > 0 the env ramps the leader's turn rate instead: not supported"
-            )
         opts = check_shield_options(
             horizon_steps=horizon_steps,
             leader_turn_angle=leader_turn_angle,
             margin=margin,
             turn_candidates=turn_candidates,
-            groups=groups,
         )
         self.policy, self.env = policy, env
         self.horizon_steps, self.margin = opts["horizon_steps"], opts["margin"]
-        self.leader_turn_angle, self.groups = opts["leader_turn_angle"], opts["groups"]
+        self.leader_turn_angle = opts["leader_turn_angle"]
         self._turns = torch.linspace(-1.0, 1.0, opts["turn_candidates"], device=env.device)
-        filtered = torch.zeros(env.num_vehicles, dtype=torch.bool, device=env.device)
-        filtered[0] = "leader" in self.groups
-        filtered[1:] = "followers" in self.groups
-        self._filtered = filtered
+        self._v_min, self._v_max = speed_limits(env.config.vehicles, env.num_vehicles, env.device)
         self.last_override_count = 0
         """How many vehicles' own actions the last call found unsafe (each then takes the
         nearest safe candidate, or the clearest, which may be its own)."""
@@ -182,7 +171,7 @@ class SafetyShield:
             they would touch, m (negative: a predicted contact; ``inf``: nothing near).
         """
         cfg = self.env.config
-        radius, dt = cfg.vehicle_radius, cfg.dt
+        radius, dt = cfg.vehicles.vehicle_radius, cfg.world.dt
         k = turn.shape[1]
         full_turn = turn.new_zeros(self.env.num_envs, self.env.num_vehicles, k)
         full_accel = torch.zeros_like(full_turn)
@@ -190,15 +179,15 @@ class SafetyShield:
         full_accel[env_index, vehicle] = accel
         omega, acc = self.env.action_controls(full_turn, full_accel[:, 1:])
         omega, acc = omega[env_index, vehicle], acc[env_index, vehicle]  # (R, K)
-        v_min = self.env.v_min[vehicle].unsqueeze(-1)
-        v_max = self.env.v_max[vehicle].unsqueeze(-1)
+        v_min = self._v_min[vehicle].unsqueeze(-1)
+        v_max = self._v_max[vehicle].unsqueeze(-1)
         discs = world["discs"][env_index]  # (R, M, 3)
         disc_reach = (discs[..., 2] + radius).unsqueeze(1)  # (R, 1, M)
         sensed_disc = world["sensed_disc"][env_index, vehicle].unsqueeze(1)  # (R, 1, M)
         sensed_vehicle = world["sensed_vehicle"][env_index, vehicle].unsqueeze(1)  # (R, 1, n)
         others_at = world["position"][env_index].unsqueeze(1)  # (R, 1, n, 2)
         others_step = world["step"][env_index].unsqueeze(1)
-        edge = cfg.map_half_size - radius
+        edge = cfg.world.map_half_size - radius
 
         pos = world["position"][env_index, vehicle].unsqueeze(1).expand(-1, k, 2)  # (R, K, 2)
         head = world["heading"][env_index, vehicle].unsqueeze(1).expand(-1, k)
@@ -233,7 +222,7 @@ class SafetyShield:
             # at the target), nothing counts
             step_gap = step_gap.masked_fill((h >= horizon).unsqueeze(-1) | arrived, math.inf)
             if has_leader:
-                near = planar_norm(self.env.target - nxt) <= cfg.target_radius
+                near = planar_norm(self.env.target - nxt) <= cfg.world.target_radius
                 arrived = arrived | (near & leader.unsqueeze(-1))
             worst = torch.minimum(worst, step_gap)
             pos = nxt
@@ -260,18 +249,18 @@ class SafetyShield:
         position, heading, speed = both("position"), both("heading")[..., 0], both("speed")[..., 0]
         discs = env.obstacles
         surface = torch.cdist(position, discs[..., :2]) - discs[:, None, :, 2]
-        sensed_disc = (surface < cfg.sensing_range) & (discs[:, None, :, 2] > 0)
+        sensed_disc = (surface < cfg.sensing.sensing_range) & (discs[:, None, :, 2] > 0)
         if env.leader_blind_discs is not None:
             sensed_disc &= ~env.leader_blind_discs
         n = position.shape[1]
         not_self = ~torch.eye(n, dtype=torch.bool, device=position.device)
-        sensed_vehicle = (torch.cdist(position, position) < cfg.sensing_range) & not_self
+        sensed_vehicle = (torch.cdist(position, position) < cfg.sensing.sensing_range) & not_self
         direction = torch.stack((torch.cos(heading), torch.sin(heading)), dim=-1)
         return {
             "position": position,
             "heading": heading,
             "speed": speed,
-            "step": speed.unsqueeze(-1) * direction * cfg.dt,
+            "step": speed.unsqueeze(-1) * direction * cfg.world.dt,
             "discs": discs,
             "sensed_disc": sensed_disc,
             "sensed_vehicle": sensed_vehicle,
@@ -281,7 +270,7 @@ class SafetyShield:
     def filter(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Replaces the unsafe actions in ``tensordict`` (which holds the policy's actions).
 
-        The policy's own actions are checked for every filtered vehicle of the envs whose
+        The policy's own actions are checked for every vehicle of the envs whose
         ``"done"`` (if present) is false; the candidates only for the vehicles whose own action
         is unsafe.
         """
@@ -295,7 +284,7 @@ class SafetyShield:
         turn = torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1).to(like).clamp(-1.0, 1.0)  # (B, n)
         accel = torch.cat((torch.zeros_like(a_l[..., 0]), a_f[..., 1]), dim=-1).to(like)
         accel = accel.clamp(-1.0, 1.0)
-        rows = self._filtered.expand_as(turn)
+        rows = torch.ones_like(turn, dtype=torch.bool)
         done = tensordict.get("done", None)
         if done is not None:  # a finished episode's actions no longer matter
             rows = rows & ~done.view(-1, 1)

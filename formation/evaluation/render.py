@@ -1,5 +1,7 @@
 """Pictures of formations: trajectory plots, GIF animations and single RGB frames.
 
+Drawing only: the episodes come from :func:`formation.evaluation.rollout.record_episode`.
+
 Everything draws on matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``: no screen, no
 pyplot, and the user's pyplot backend is left alone) in the world frame (m), with
 an equal aspect and the map's bounds. Vehicles are coloured by their tree level: the leader
@@ -7,7 +9,9 @@ level 0, its followers level 1, their followers level 2, and so on.
 
 Typical use::
 
-    from formation.render import record_episode, plot_trajectories, animate
+    from formation.evaluation.render import animate, plot_trajectories
+    from formation.evaluation.rollout import record_episode
+
     ep = record_episode("classical", {"formation": "paper-9"}, layout=3)
     plot_trajectories(ep, "paper9_layout3.png")
     animate(ep, "paper9_layout3.gif")
@@ -23,16 +27,15 @@ import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from PIL import Image
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from formation.events import Event
-from formation.scenario import INACTIVE
+from formation.evaluation.rollout import active_discs
+from formation.sim.events import Event
 
 __all__ = [
-    "record_episode",
     "plot_trajectories",
     "animate",
     "render_frame",
@@ -55,117 +58,6 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _active(obstacles: np.ndarray) -> np.ndarray:
-    """The real discs of a layout ``(M, 3)``: inactive padding (radius 0, far away) removed."""
-    obstacles = np.asarray(obstacles, dtype=np.float32).reshape(-1, 3)
-    keep = (obstacles[:, 2] > 0) & (np.abs(obstacles[:, :2]).max(-1) < INACTIVE / 2)
-    return obstacles[keep]
-
-
-# ---------------------------------------------------------------------------------- recording
-def record_episode(
-    policy,
-    env_kwargs: Mapping | None = None,
-    layout: int = 0,
-    max_steps: int | None = None,
-    shield: bool | Mapping | None = None,
-) -> dict:
-    """Runs one episode of one formation and returns its full state history.
-
-    Args:
-        policy: a TorchRL policy module (``td -> td``), ``"classical"`` or a checkpoint path
-            (see :func:`formation.evaluate.resolve_policy`; it is resolved against the env built
-            here, so a classical controller reads this env's obstacles). Runs deterministically
-            under ``torch.no_grad()``.
-        env_kwargs: keyword arguments of :class:`~formation.env.FormationEnv` (``formation``,
-            ``config``, ``device``, any config override, ...). ``num_envs`` is forced to 1; when
-            ``obstacles`` is not given, the evaluation bank's layout ``layout`` is used.
-        layout: bank layout index (ignored when ``env_kwargs`` gives ``obstacles``).
-        max_steps: stop after this many steps even if the episode has not ended (default: the
-            env's ``max_steps``).
-        shield: ``True`` or a mapping of :class:`~formation.shield.SafetyShield` options: the
-            policy drives behind that safety shield.
-
-    Returns:
-        A dict of numpy arrays and scalars, ``T`` being the number of steps taken:
-
-        - ``positions`` ``[T+1, n, 2]`` (m, world frame; the leader first, then the followers in
-          the formation's order), ``headings`` ``[T+1, n]`` (rad), ``speeds`` ``[T+1, n]`` (m/s);
-        - ``slots`` ``[T+1, N, 2]`` (desired follower positions, m), ``slot_errors``
-          ``[T+1, N]`` (m);
-        - ``events`` ``[T+1]`` the root :class:`~formation.events.Event` code at each state (0
-          at the reset state), ``vehicle_events`` ``[T+1, n]``; ``event`` the final root code;
-        - ``time`` ``[T+1]`` (s), ``obstacles`` ``[M, 3]`` the active discs (x, y, r) in m,
-          ``target`` ``[2]`` (m), ``target_radius`` (m), ``map_half_size`` (m),
-          ``vehicle_radius`` (m), ``dt`` (s);
-        - the tree: ``parent_index`` ``[N]`` (index into the ``n`` vehicles), ``levels`` ``[n]``
-          (0 for the leader), ``names`` (list of ``n`` str), ``layout``.
-    """
-    from formation.config import EnvConfig
-    from formation.env import FormationEnv
-    from formation.evaluate import resolve_policy
-    from formation.shield import shielded
-
-    kwargs = dict(env_kwargs or {})
-    kwargs["num_envs"] = 1
-    config = kwargs.get("config")
-    if config is not None:  # an episode of the formation as given, never a randomised one
-        config = config if isinstance(config, EnvConfig) else EnvConfig.from_dict(config)
-        kwargs["config"] = config.evaluation()
-    if "obstacles" not in kwargs:
-        kwargs["obstacles"] = "bank"
-        kwargs["bank_offset"] = int(layout)
-    env = FormationEnv(**kwargs)
-    module = shielded(resolve_policy(policy, env), env, shield)
-    limit = env.config.max_steps if max_steps is None else int(max_steps)
-
-    keys = ("position", "heading", "speed", "event")
-    hist: dict[str, list[np.ndarray]] = {k: [] for k in (*keys, "slot", "slot_error", "root")}
-
-    def record(td) -> None:
-        for k in keys:
-            both = torch.cat((td["leader", k], td["followers", k]), dim=-2)[0]
-            hist[k].append(_np(both))
-        hist["slot"].append(_np(td["followers", "slot"][0]))
-        hist["slot_error"].append(_np(td["followers", "slot_error"][0, :, 0]))
-        hist["root"].append(int(td["event"][0, 0]))
-
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
-        record(td)
-        for _ in range(limit):
-            td = env.step(module(td)).get("next")
-            record(td)
-            if bool(td["done"].any()):
-                break
-
-    tree = env.formation
-    levels = np.concatenate(([0], _np(tree.levels)))
-    events = np.asarray(hist["root"], dtype=np.int64)
-    return {
-        "positions": np.stack(hist["position"]).astype(np.float32),
-        "headings": np.stack(hist["heading"])[..., 0].astype(np.float32),
-        "speeds": np.stack(hist["speed"])[..., 0].astype(np.float32),
-        "slots": np.stack(hist["slot"]).astype(np.float32),
-        "slot_errors": np.stack(hist["slot_error"]).astype(np.float32),
-        "events": events,
-        "vehicle_events": np.stack(hist["event"])[..., 0].astype(np.int64),
-        "event": int(events[-1]),
-        "time": np.arange(len(events), dtype=np.float32) * env.config.dt,
-        "obstacles": _active(_np(env.obstacles[0])),
-        "target": _np(env.target).astype(np.float32),
-        "target_radius": float(env.config.target_radius),
-        "map_half_size": float(env.config.map_half_size),
-        "vehicle_radius": float(env.config.vehicle_radius),
-        "dt": float(env.config.dt),
-        "parent_index": _np(tree.parent_index).astype(np.int64),
-        "levels": levels.astype(np.int64),
-        "names": tree.names,
-        "layout": int(layout) if "bank_offset" in kwargs else None,
-    }
-
-
-# ---------------------------------------------------------------------------------- drawing
 def _axes(fig: Figure, half: float, title: str | None):
     ax = fig.add_axes((0.13, 0.09, 0.84, 0.84)) if title else fig.add_axes((0.13, 0.09, 0.84, 0.88))
     ax.set_xlim(-half, half)
@@ -180,7 +72,7 @@ def _axes(fig: Figure, half: float, title: str | None):
 
 
 def _draw_static(ax, obstacles: np.ndarray, target: np.ndarray, target_radius: float) -> None:
-    discs = [Circle((float(x), float(y)), float(r)) for x, y, r in _active(obstacles)]
+    discs = [Circle((float(x), float(y)), float(r)) for x, y, r in active_discs(obstacles)]
     ax.add_collection(PatchCollection(discs, facecolor=_OBSTACLE, edgecolor="k", lw=0.5, alpha=0.8))
     ax.add_patch(
         Circle(tuple(map(float, target)), target_radius, fc=_TARGET, ec="k", lw=0.6, alpha=0.6)
@@ -200,14 +92,14 @@ def plot_trajectories(
     dpi: int = 120,
     title: str | None = None,
 ) -> Path:
-    """Writes a PNG of an episode from :func:`record_episode`.
+    """Writes a PNG of an episode from :func:`~formation.evaluation.rollout.record_episode`.
 
     Draws the obstacles (discs), the target (its reach radius and a star), every vehicle's path
     coloured by its tree level, and the formation at a few instants (lines from each follower to
     its parent, vehicles as dots), with a legend, an equal aspect and the map's bounds.
 
     Args:
-        episode: the dict of :func:`record_episode`.
+        episode: the dict of :func:`~formation.evaluation.rollout.record_episode`.
         path: output file (``.png``).
         instants: how many evenly spaced instants to draw the formation at (the first and last
             included), or the explicit state indices.
@@ -421,7 +313,7 @@ def render_frame(
 
 
 def render_env(env, index: int = 0, **kwargs) -> np.ndarray:
-    """:func:`render_frame` of a :class:`~formation.env.FormationEnv`'s current state (env
+    """:func:`render_frame` of a :class:`~formation.sim.env.FormationEnv`'s current state (env
     ``index``): positions, headings, slots, formation links and obstacles read from the env.
     Extra keyword arguments go to :func:`render_frame`. Returns ``[H, W, 3]`` uint8."""
     levels = np.concatenate(([0], _np(env.formation.levels)))
@@ -433,8 +325,8 @@ def render_env(env, index: int = 0, **kwargs) -> np.ndarray:
         slots=env.formation_slots()[index],
         parent_index=env.parent_index,
         levels=levels,
-        map_half_size=env.config.map_half_size,
-        target_radius=env.config.target_radius,
+        map_half_size=env.config.world.map_half_size,
+        target_radius=env.config.world.target_radius,
         **kwargs,
     )
 
@@ -448,7 +340,7 @@ def animate(
     dpi: int = 72,
     trail: int | None = None,
 ) -> Path:
-    """Writes a GIF of an episode from :func:`record_episode`.
+    """Writes a GIF of an episode from :func:`~formation.evaluation.rollout.record_episode`.
 
     One frame per ``stride`` states (the last state always included), so an episode of ``T``
     steps gives ``ceil((T+1) / stride)`` frames, or one more when the last state falls between
@@ -458,7 +350,7 @@ def animate(
     all frames keeps the frame-to-frame deltas small).
 
     Args:
-        episode: the dict of :func:`record_episode`.
+        episode: the dict of :func:`~formation.evaluation.rollout.record_episode`.
         path: output file (``.gif``).
         fps: frames per second of the GIF.
         stride: states per frame (>= 1).
@@ -520,8 +412,6 @@ def animate(
 def _palette(first: Image.Image, colours: int = 96) -> Image.Image:
     """A fixed GIF palette: the first frame's colours plus pure and faded level colours (the
     paths are drawn later, so they are not all in the first frame)."""
-    from matplotlib.colors import to_rgb
-
     swatch = []
     for hexcode in (*_LEVEL_COLOURS, "#000000", "#ffffff", _OBSTACLE, _TARGET):
         rgb = np.array(to_rgb(hexcode))

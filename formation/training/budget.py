@@ -26,9 +26,6 @@ class RunBudget:
         budget_s: seconds the whole run may take (0: no limit), s.
         spent_s: seconds of this run spent before this process started (a resumed run's earlier
             training time), s.
-        include_report: ``True``: the budget bounds the run, the report included: training
-            stops when the run so far, one more iteration and :attr:`reserve_s` would exceed it.
-            ``False``: it bounds the training alone (the training time reaches ``budget_s``).
         window: how many iterations the speed is measured over, at the start and at the end.
         clock: seconds, monotonic (a test's fake clock).
         started: the ``clock``'s reading when this process's part of the run began (default:
@@ -41,7 +38,6 @@ class RunBudget:
         self,
         budget_s: float,
         spent_s: float = 0.0,
-        include_report: bool = True,
         window: int = 20,
         clock: Callable[[], float] = time.perf_counter,
         started: float | None = None,
@@ -54,7 +50,6 @@ class RunBudget:
             raise ValueError(f"window must be >= 1, got {window}")
         self.budget_s = float(budget_s)
         self.spent_s = float(spent_s)
-        self.include_report = include_report
         self.window = window
         self._clock = clock
         self._started = clock() if started is None else float(started)
@@ -91,19 +86,16 @@ class RunBudget:
         """The seconds kept for the report now: the reserve times :meth:`slowdown`."""
         return self.reserve_s * self.slowdown()
 
-    def exhausted(self, training_s: float, next_extra_s: float = 0.0) -> bool:
-        """Whether training stops now.
+    def exhausted(self, next_extra_s: float = 0.0) -> bool:
+        """Whether training stops now: the run so far, one more iteration (the median of the
+        latest), ``next_extra_s`` and :meth:`report_reserve_s` would exceed the budget.
 
         Args:
-            training_s: the run's training seconds so far (a resumed run's included), s; used
-                when the budget bounds the training alone.
             next_extra_s: seconds the next iteration adds beyond an iteration's usual cost (a
                 validation it will run), s.
         """
         if not self.budget_s:
             return False
-        if not self.include_report:
-            return training_s >= self.budget_s
         next_iteration = statistics.median(self._last) if self._last else 0.0
         planned = self.elapsed_s() + next_iteration + next_extra_s + self.report_reserve_s()
         return planned > self.budget_s
@@ -112,7 +104,6 @@ class RunBudget:
         """The budget's figures for ``timing.json``, s."""
         return {
             "budget_s": self.budget_s,
-            "include_report": self.include_report,
             "report_reserve_measured_s": self.reserve_s,
             "slowdown": self.slowdown(),
             "report_reserve_s": self.report_reserve_s(),

@@ -17,16 +17,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from formation.config import EnvConfig  # noqa: E402
-from formation.evaluate import evaluate, to_markdown  # noqa: E402
+from formation.evaluation.harness import evaluate  # noqa: E402
+from formation.evaluation.render import animate, plot_trajectories  # noqa: E402
+from formation.evaluation.rollout import record_episode  # noqa: E402
+from formation.evaluation.tables import to_markdown  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
-from formation.render import animate, plot_trajectories, record_episode  # noqa: E402
-from formation.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
-from formation.shield import check_shield_options  # noqa: E402
+from formation.sim.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
 
 __all__ = [
     "write_report",
     "classical_rows",
-    "shield_options",
     "averaged_policy_sentence",
     "plot_learning_curves",
     "plot_success_curve",
@@ -147,48 +147,52 @@ def averaged_policy_sentence(snapshot_frames: Sequence[int]) -> str | None:
     return None
 
 
-def shield_options(cfg) -> dict | None:
-    """The :class:`~formation.shield.SafetyShield` options of the recipe's ``shield`` section,
-    checked (:func:`~formation.shield.check_shield_options`, whose ``ValueError`` names the bad
-    one), or ``None`` when ``shield.report_rows`` is false or the config has no such section."""
-    section = cfg.get("shield")
-    if section is None:
-        return None
-    options = check_shield_options(**{k: v for k, v in section.items() if k != "report_rows"})
-    return options if section.report_rows else None
-
-
-def classical_rows(cfg, env_config: Mapping | None) -> list[dict]:
-    """The classical controller's results on each of ``cfg.eval.formations`` (in that order)
-    over ``cfg.eval.num_layouts`` bank layouts, in the physics ``env_config`` (a trained
-    checkpoint's ``"env_config"``; ``None``: SPEC.md's) with the leader's full steering range
-    (:meth:`~formation.config.EnvConfig.full_leader_steering`); with ``shield.report_rows``,
-    each formation's row is followed by the same controller's behind the safety shield. They do
-    not depend on any training, so the recipe computes them first. The global torch RNG is left
-    as it was."""
+def classical_rows(
+    formations: Sequence[str],
+    num_layouts: int,
+    env_config: Mapping | None,
+    *,
+    shield: Mapping | None = None,
+    device: str = "cpu",
+) -> list[dict]:
+    """The classical controller's results on each of ``formations`` (in that order) over
+    ``num_layouts`` bank layouts, in the physics ``env_config`` (``EnvConfig.to_dict()`` of the
+    training physics, a trained checkpoint's ``"env_config"``; ``None``: the default
+    ``EnvConfig``) with the leader's full steering range
+    (:meth:`~formation.config.EnvConfig.full_leader_steering`); with ``shield`` (checked
+    :class:`~formation.control.shield.SafetyShield` options), each formation's row is followed
+    by the same controller's behind the safety shield. They do not depend on any training, so
+    the recipe computes them first. The global torch RNG is left as it was."""
     config = None if env_config is None else EnvConfig.from_dict(env_config).full_leader_steering()
     with torch.random.fork_rng(devices=[]):
-        return _bank_rows(cfg, "classical", "classical", config)
+        return _bank_rows("classical", "classical", config, formations, num_layouts, shield, device)
 
 
-def _bank_rows(cfg, policy, label: str, config) -> list[dict]:
-    """``policy`` (an :func:`~formation.evaluate.evaluate` spec) on each of
-    ``cfg.eval.formations`` over ``cfg.eval.num_layouts`` bank layouts, labelled ``label``,
-    each followed by ``policy`` behind the safety shield when :func:`shield_options` says so."""
-    shield = shield_options(cfg)
-    variants = [(None, label)] + ([(shield, f"{label} + shield")] if shield else [])
+def _bank_rows(
+    policy,
+    label: str,
+    config,
+    formations: Sequence[str],
+    num_layouts: int,
+    shield: Mapping | None,
+    device: str,
+) -> list[dict]:
+    """``policy`` (an :func:`~formation.evaluation.harness.evaluate` spec) on each of
+    ``formations`` over ``num_layouts`` bank layouts, labelled ``label``, each followed by
+    ``policy`` behind the safety shield when ``shield`` holds its options."""
+    variants = [(None, label)] + ([(dict(shield), f"{label} + shield")] if shield else [])
     return [
         evaluate(
             policy,
             name,
             config=config,
-            num_layouts=cfg.eval.num_layouts,
-            device=cfg.device,
+            num_layouts=num_layouts,
+            device=device,
             formation_name=name,
             policy_name=variant_label,
             shield=options,
         )
-        for name in cfg.eval.formations
+        for name in formations
         for options, variant_label in variants
     ]
 
@@ -196,24 +200,32 @@ def _bank_rows(cfg, policy, label: str, config) -> list[dict]:
 def write_report(
     out: str | Path,
     checkpoint: str | Path,
-    cfg,
     history: Sequence[Mapping],
     evals: Sequence[Mapping],
+    *,
+    formations: Sequence[str],
+    num_layouts: int,
+    render: bool = True,
+    shield: Mapping | None = None,
     classical: Sequence[Mapping] = (),
+    device: str = "cpu",
 ) -> Path:
     """Evaluates the checkpoint (and the classical controller) and writes ``out/report.md``.
 
     Args:
         out: the run folder.
         checkpoint: the trained checkpoint.
-        cfg: the recipe config (``eval`` section used: formations, num_layouts,
-            compare_classical, render; ``device``).
         history: one mapping per training iteration (``frames`` and logged scalars).
         evals: the periodic evaluations ``{"frames", "time_s", "success"}``.
+        formations: the evaluated formations (preset names or formation files).
+        num_layouts: evaluation bank layouts per formation.
+        render: also a trajectory plot and an animation per formation (bank layout 0).
+        shield: checked :class:`~formation.control.shield.SafetyShield` options: each policy's
+            row is followed by the same policy's behind the shield; None: no shield rows.
         classical: the classical controller's rows to set beside the DDPG rows,
-            :func:`classical_rows` of the same config and physics (one per
-            ``eval.formations``; the recipe computes them before training, to measure the
-            report's cost), or none.
+            :func:`classical_rows` of the same formations, layouts, physics and shield (the
+            recipe computes them before training, to measure the report's cost), or none.
+        device: the torch device.
 
     Returns:
         The path of ``report.md``.
@@ -243,7 +255,7 @@ def write_report(
             "",
         ]
         budget = timing.get("budget")
-        if budget and budget["budget_s"] and budget["include_report"]:
+        if budget and budget["budget_s"]:
             lines += [
                 f"Budget: {budget['budget_s']:.0f} s for the whole run, this report included "
                 f"(`train.time_budget_s`): the classical rows, computed before training, took "
@@ -274,16 +286,14 @@ def write_report(
             "",
         ]
 
-    shield = shield_options(cfg)
     per = 2 if shield else 1  # rows per formation and policy
-    if classical and len(classical) != per * len(cfg.eval.formations):
+    if classical and len(classical) != per * len(formations):
         raise ValueError(
-            f"{len(classical)} classical rows for {len(cfg.eval.formations)} eval.formations "
-            f"({per} each)"
+            f"{len(classical)} classical rows for {len(formations)} formations ({per} each)"
         )
-    ddpg = _bank_rows(cfg, str(checkpoint), "ddpg", env_config)
+    ddpg = _bank_rows(str(checkpoint), "ddpg", env_config, formations, num_layouts, shield, device)
     results = []
-    for i in range(len(cfg.eval.formations)):
+    for i in range(len(formations)):
         results += ddpg[per * i : per * (i + 1)] + list(classical[per * i : per * (i + 1)])
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = to_markdown(results)
@@ -292,8 +302,8 @@ def write_report(
     if shield:
         lines += [
             "Rows `+ shield`: the same policy behind the safety shield "
-            "(`formation.shield.SafetyShield`, the recipe's `shield` section): a vehicle keeps "
-            f"its action unless holding it {shield['horizon_steps']} steps (the leader: long "
+            "(`formation.control.shield.SafetyShield`, the recipe's `shield` section): a vehicle "
+            f"keeps its action unless holding it {shield['horizon_steps']} steps (the leader: long "
             f"enough to turn {shield['leader_turn_angle']} rad) comes within "
             f"{shield['margin']} m of a contact with what it senses, and otherwise takes the "
             "nearest of the candidate actions that stays clear. The policy is unchanged; "
@@ -301,9 +311,9 @@ def write_report(
             "",
         ]
 
-    if cfg.eval.render:
+    if render:
         lines += ["## One episode per formation (bank layout 0)", ""]
-        for name in cfg.eval.formations:
+        for name in formations:
             episode = record_episode(
                 str(checkpoint), {"formation": name, "config": env_config}, layout=0
             )

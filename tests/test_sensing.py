@@ -1,4 +1,4 @@
-"""The obstacle, neighbour and wall blocks against a per-vehicle reference and hand-made scenes."""
+"""The obstacle and neighbour blocks against a per-vehicle reference and a hand-made scene."""
 
 import math
 
@@ -7,20 +7,15 @@ import pytest
 import torch
 
 from formation.config import EnvConfig
-from formation.observations import (
-    near_field_features,
-    neighbour_features,
-    obstacle_features,
-    wall_features,
-)
-from formation.scenario import INACTIVE
+from formation.sim.layouts import INACTIVE
+from formation.sim.sensing import neighbour_features, obstacle_features
 
 CFG = EnvConfig()
 
 
 def reference_obstacles(pos, heading, obstacles, cfg):
     """One vehicle at a time, sorted in Python: (4K,) feature by feature."""
-    rng, k = cfg.sensing_range, cfg.num_sensed_obstacles
+    rng, k = cfg.sensing.sensing_range, cfg.sensing.num_sensed_obstacles
     seen = []
     for ox, oy, r in obstacles:
         surface = math.hypot(ox - pos[0], oy - pos[1]) - r
@@ -38,7 +33,7 @@ def reference_obstacles(pos, heading, obstacles, cfg):
 
 def reference_neighbours(positions, headings, j, cfg):
     """Follower j (>= 1) of one formation: (3K',) feature by feature."""
-    rng, k = cfg.sensing_range, cfg.num_sensed_neighbours
+    rng, k = cfg.sensing.sensing_range, cfg.sensing.num_sensed_neighbours
     px, py = positions[j]
     seen = sorted(
         (math.hypot(x - px, y - py), x - px, y - py)
@@ -67,7 +62,7 @@ def test_obstacle_block_matches_reference(num_obstacles):
     if num_obstacles == 8:  # two inactive discs, as the layouts pad them
         obstacles[:, -2:] = torch.tensor([INACTIVE, INACTIVE, 0.0])
     block = obstacle_features(pos, heading, obstacles, CFG)
-    assert block.shape == (b, n, 4 * CFG.num_sensed_obstacles)
+    assert block.shape == (b, n, 4 * CFG.sensing.num_sensed_obstacles)
     for e in range(b):
         for v in range(n):
             expected = reference_obstacles(
@@ -82,7 +77,7 @@ def test_obstacle_block_layout_in_a_hand_made_scene():
     heading = torch.full((1, 1), math.pi / 2)
     obstacles = torch.tensor([[[0.0, 50.0, 10.0], [-30.0, 0.0, 5.0], [400.0, 0.0, 10.0]]])
     block = obstacle_features(pos, heading, obstacles, CFG)[0, 0]
-    k = CFG.num_sensed_obstacles
+    k = CFG.sensing.num_sensed_obstacles
     forward, left, surface, radius = block.view(4, k)
     # nearest surface first: the disc on the left (25 m), then the one ahead (40 m)
     torch.testing.assert_close(forward[:2], torch.tensor([0.0, 0.5]), atol=1e-6, rtol=0)
@@ -98,47 +93,8 @@ def test_neighbour_block_matches_reference(n):
     pos = (torch.rand(b, n, 2, generator=gen) - 0.5) * 200
     heading = (torch.rand(b, n, generator=gen) - 0.5) * 2 * math.pi
     block = neighbour_features(pos, heading, CFG)
-    assert block.shape == (b, n - 1, 3 * CFG.num_sensed_neighbours)
+    assert block.shape == (b, n - 1, 3 * CFG.sensing.num_sensed_neighbours)
     for e in range(b):
         for j in range(1, n):
             expected = reference_neighbours(pos[e].tolist(), heading[e].tolist(), j, CFG)
             np.testing.assert_allclose(block[e, j - 1].numpy(), expected, atol=2e-6)
-
-
-def test_wall_block_in_a_hand_made_scene():
-    """Near the east edge heading north, in the south-west corner heading east, mid-map."""
-    pos = torch.tensor([[[240.0, 0.0], [-245.0, -230.0], [0.0, 0.0]]])
-    heading = torch.tensor([[math.pi / 2, 0.0, 1.0]])
-    block = wall_features(pos, heading, CFG)
-    assert block.shape == (1, 3, 6)
-    expected = [
-        # edge x = 250 is 10 m east: to the right of a vehicle heading north; y edges out of range
-        [0.0, -0.1, 0.0, 0.0, 0.1, 1.0],
-        # edge x = -250 is 5 m behind, edge y = -250 is 20 m to the right
-        [-0.05, 0.0, 0.0, -0.2, 0.05, 0.2],
-        # nothing within the 100 m range
-        [0.0, 0.0, 0.0, 0.0, 1.0, 1.0],
-    ]
-    np.testing.assert_allclose(block[0].numpy(), expected, atol=1e-6)
-
-
-def test_near_field_block_in_a_hand_made_scene():
-    """exp(-gap / 10 m) to the disc's surface and to the other vehicles' discs, nearest first."""
-    cfg = EnvConfig(follower_near_field_scale=10.0)
-    # vehicle 1 (a follower) at the origin heading east; vehicle 0 12 m north of it, vehicle
-    # 2 inside its disc (1.5 m east); a 5 m disc whose surface is 14 m west, one out of range
-    pos = torch.tensor([[[0.0, 12.0], [0.0, 0.0], [1.5, 0.0]]])
-    heading = torch.zeros(1, 3)
-    obstacles = torch.tensor([[[-19.0, 0.0, 5.0], [300.0, 0.0, 10.0]]])
-    block = near_field_features(
-        obstacle_features(pos, heading, obstacles, cfg)[:, 1:],
-        neighbour_features(pos, heading, cfg),
-        cfg,
-    )
-    assert block.shape == (1, 2, cfg.num_sensed_obstacles + cfg.num_sensed_neighbours)
-    r = cfg.vehicle_radius
-    # follower 1: the disc at 14 - r; then nothing; vehicle 2 touching (gap 0); vehicle 0 at 12 - 2r
-    expected = [math.exp(-(14.0 - r) / 10.0), 0.0, 0.0, 0.0, 1.0, math.exp(-(12.0 - 2 * r) / 10.0)]
-    np.testing.assert_allclose(block[0, 0].numpy(), expected, atol=1e-6)
-    with pytest.raises(ValueError, match="follower_near_field_scale must be >= 0"):
-        EnvConfig(follower_near_field_scale=-1.0)

@@ -1,0 +1,134 @@
+"""Collision checks at the next state and along the route (docs/task.md, *Collisions*).
+
+A vehicle collides with a disc when its own disc overlaps the obstacle at the next state
+(``OBSTACLE``) or when the straight chord of its step passes within ``r + radius`` of the
+disc's centre (``ROUTE``); two vehicles collide when their closest approach over the step,
+both moving linearly, is below ``2 r`` (``VEHICLE``); a vehicle whose disc leaves the map is
+``OUT_OF_MAP``. All vehicles, pairs and envs are checked at once.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from formation.sim.events import Event
+from formation.sim.geometry import closest_approach_distance_sq, segment_point_distance_sq
+
+__all__ = ["VehiclePairs", "disc_contact", "touches_discs", "collision_codes", "episode_events"]
+
+
+class VehiclePairs:
+    """The vehicle pairs ``i < j`` of an ``n``-vehicle formation and which vehicles each
+    involves: ``i``, ``j``, ``flat`` (``i * n + j``) ``(P,)`` and ``members`` ``(P, n)`` (1 where
+    the pair holds the vehicle)."""
+
+    def __init__(self, n: int, device: torch.device | str) -> None:
+        self.i, self.j = torch.triu_indices(n, n, 1, device=device)
+        self.flat = self.i * n + self.j
+        self.members = torch.zeros(self.i.numel(), n, device=device)
+        pairs = torch.arange(self.i.numel(), device=device)
+        self.members[pairs, self.i] = 1.0
+        self.members[pairs, self.j] = 1.0
+
+
+def disc_contact(
+    old_pos: torch.Tensor,
+    pos: torch.Tensor,
+    discs: torch.Tensor,
+    surface: torch.Tensor,
+    vehicle_radius: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which vehicles touch one of ``discs`` ``(B, m, 3)``.
+
+    Args:
+        old_pos, pos: ``(B, n, 2)`` positions before and after the step, world frame, m.
+        discs: ``(B, m, 3)`` ``(x, y, r)``, m.
+        surface: ``(B, n)`` each new position's distance to the nearest of their surfaces, m.
+        vehicle_radius: m.
+
+    Returns:
+        ``(at_next, along)``: ``(B, n)`` bool each, at the next state and along the route.
+    """
+    reach = (discs[..., 2] + vehicle_radius).unsqueeze(1)  # (B, 1, m)
+    along = (segment_point_distance_sq(old_pos, pos, discs[..., :2]) < reach * reach).any(-1)
+    return surface < vehicle_radius, along
+
+
+def touches_discs(
+    old_pos: torch.Tensor, pos: torch.Tensor, discs: torch.Tensor, vehicle_radius: float
+) -> torch.Tensor:
+    """``(B, n)`` bool: which vehicles touch one of ``discs`` ``(B, m, 3)`` at the next state
+    ``pos`` or along the route from ``old_pos`` (``(B, n, 2)`` each, m)."""
+    x = discs[:, None, :, 0] - pos[:, :, 0, None]
+    y = discs[:, None, :, 1] - pos[:, :, 1, None]
+    surface = (torch.addcmul(x * x, y, y).sqrt_() - discs[:, None, :, 2]).amin(-1)
+    at_next, along = disc_contact(old_pos, pos, discs, surface, vehicle_radius)
+    return at_next | along
+
+
+def collision_codes(
+    old_pos: torch.Tensor,
+    pos: torch.Tensor,
+    discs: torch.Tensor,
+    surface: torch.Tensor,
+    pairwise: tuple[torch.Tensor, torch.Tensor],
+    pairs: VehiclePairs,
+    vehicle_radius: float,
+    map_half_size: float,
+) -> torch.Tensor:
+    """Each vehicle's own collision code at this step, ``(B, n)`` int64 (0: none); where
+    several apply, the highest priority wins (``OBSTACLE`` > ``ROUTE`` > ``VEHICLE`` >
+    ``OUT_OF_MAP``).
+
+    Args:
+        old_pos, pos: ``(B, n, 2)`` positions before and after the step, m.
+        discs: ``(B, m, 3)`` the discs that end an episode.
+        surface: ``(B, n)`` from each new position to the nearest surface of ``discs``, m.
+        pairwise: :func:`~formation.sim.sensing.pairwise_offsets` of ``pos``.
+        pairs: the formation's :class:`VehiclePairs`.
+        vehicle_radius, map_half_size: m.
+    """
+    r = vehicle_radius
+    at_next, along = disc_contact(old_pos, pos, discs, surface, r)
+    i, j, flat = pairs.i, pairs.j, pairs.flat
+    x0, y0 = old_pos[..., 0], old_pos[..., 1]
+    gap_sq = closest_approach_distance_sq(  # (B, pairs)
+        x0.index_select(1, i) - x0.index_select(1, j),
+        y0.index_select(1, i) - y0.index_select(1, j),
+        pairwise[0].flatten(1).index_select(1, flat),
+        pairwise[1].flatten(1).index_select(1, flat),
+    )
+    hit_pair = (gap_sq < 4 * r * r).to(pos.dtype)
+    hit_vehicle = (hit_pair @ pairs.members) > 0
+    outside = (pos.abs() > map_half_size - r).any(-1)
+    code = torch.zeros(at_next.shape, dtype=torch.int64, device=pos.device)
+    for event, hit in (
+        (Event.OUT_OF_MAP, outside),
+        (Event.VEHICLE, hit_vehicle),
+        (Event.ROUTE, along),
+        (Event.OBSTACLE, at_next),
+    ):  # the last write wins: highest priority last
+        code = torch.where(hit, int(event), code)
+    return code
+
+
+def episode_events(
+    vehicle_event: torch.Tensor, reached: torch.Tensor, step_count: torch.Tensor, max_steps: int
+) -> torch.Tensor:
+    """What ends each env's episode at this step, ``(B,)`` int64: the highest-priority collision
+    of any vehicle, else ``GOAL`` when the leader reached the target, else ``TIME_LIMIT`` at
+    ``max_steps``, else ``NONE``.
+
+    Args:
+        vehicle_event: ``(B, n)`` each vehicle's code (:func:`collision_codes`, the leader's
+            ``GOAL`` included); reached: ``(B,)`` bool; step_count: ``(B,)`` steps taken.
+    """
+    collided = (vehicle_event > 0) & (vehicle_event != Event.GOAL)
+    any_collision = collided.any(-1)
+    # the highest-priority (lowest) collision code of each env; a float reduction is faster
+    worst = torch.where(collided, vehicle_event, 99).to(torch.float32).amin(-1).long()
+    root_event = torch.where(any_collision, worst, torch.zeros_like(worst))
+    root_event = torch.where(~any_collision & reached, Event.GOAL, root_event)
+    timeout = (step_count >= max_steps) & (root_event == Event.NONE)
+    root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
+    return root_event
