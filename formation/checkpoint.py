@@ -38,9 +38,17 @@ class CheckpointError(ValueError):
 
 
 def save_atomic(obj: dict, path: str | Path) -> Path:
-    """Saves ``obj`` with :func:`torch.save` to ``path`` atomically; returns the path."""
+    """Saves ``obj`` with :func:`torch.save` to ``path`` atomically; returns the path.
+
+    The data goes to a temporary file beside ``path``, is flushed to disk and renamed over
+    ``path`` (then the folder is flushed), so ``path`` always holds a whole checkpoint: the
+    previous one until the rename, the new one after it. A temporary file that a killed writer
+    left behind (``.<name>.*.tmp``) is removed before writing.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as handle:
@@ -51,6 +59,11 @@ def save_atomic(obj: dict, path: str | Path) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)
     return path
 
 

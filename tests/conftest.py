@@ -1,9 +1,13 @@
 """Fixtures shared by several test modules."""
 
+import os
+import subprocess
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
 import pytest
+import torch
 
 from formation import EnvConfig, FormationEnv
 from formation.checkpoint import CHECKPOINT_FORMAT, save_atomic
@@ -42,3 +46,55 @@ def tiny_checkpoint(tmp_path):
         return save_atomic(ckpt, tmp_path / name)
 
     return save
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def one_thread():
+    """Small tensors: one torch thread is faster than several, and does not contend."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SHORT_RUN = [
+    "collector.total_frames=1280",
+    "collector.init_random_frames=640",
+    "eval.interval_frames=0",
+    "eval.formations=[]",
+    "eval.compare_classical=false",
+    "eval.render=false",
+    "shield.report_rows=false",
+    "checkpoint.interval_frames=0",
+    "logger.backend=none",
+    "logger.progress_bar=false",
+    "train.time_budget_s=0",
+    "threads=1",
+]
+"""Overrides of a short run of the recipe: its defaults (env, networks, losses, observation
+options) with a tiny frame count and no evaluation."""
+
+
+@pytest.fixture(scope="session")
+def recipe_checkpoint(tmp_path_factory) -> Path:
+    """The checkpoint of a short run of ``python recipes/ddpg_formation.py`` with its defaults
+    (:data:`SHORT_RUN`), so that reuse examples run against what the recipe writes today."""
+    run = tmp_path_factory.mktemp("recipe_run")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "recipes" / "ddpg_formation.py"),
+            *SHORT_RUN,
+            f"output_dir={run}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "WANDB_MODE": "disabled", "MPLBACKEND": "Agg"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run / "checkpoint.pt"

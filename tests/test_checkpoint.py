@@ -127,3 +127,12 @@ def test_load_policy_raises_the_same_error(tmp_path):
     path = tmp_path / "none.pt"
     with pytest.raises(CheckpointError, match="no such file"):
         load_policy(path, FormationEnv("paper-3"))
+
+
+def test_a_save_removes_the_temporary_file_a_killed_writer_left(tiny_checkpoint, tmp_path):
+    path = tiny_checkpoint("run.pt")
+    stale = tmp_path / ".run.pt.abc123.tmp"  # what a SIGKILL during torch.save leaves
+    stale.write_bytes(b"half a checkpoint")
+    save_atomic(load_checkpoint(path), path)
+    assert not stale.exists() and load_checkpoint(path)["format"] == CHECKPOINT_FORMAT
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.pt"]

@@ -21,12 +21,7 @@ SETTLE_STEPS = 40  # 20 s at dt = 0.5 s
 COLLISIONS = (Event.OBSTACLE, Event.ROUTE, Event.VEHICLE, Event.OUT_OF_MAP)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def run_first_episodes(env: FormationEnv, policy, max_steps: int | None = None) -> dict:

@@ -17,6 +17,7 @@ import dataclasses
 import html
 import math
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -33,6 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))
 SKIP_MARK = "<!-- skip-test -->"
+RUN_CHECKPOINT = "outputs/run/checkpoint.pt"
+"""The path a page's examples use for a trained run's checkpoint."""
 
 _FENCE = re.compile(r"^(?P<indent> {0,3})(?P<fence>`{3,}|~{3,})\s*(?P<info>.*?)\s*$")
 # Directives whose body is Markdown (so python blocks inside them are examples too).
@@ -150,8 +153,13 @@ def test_pages_have_examples():
 
 
 @pytest.mark.parametrize("page", [p for p in PAGES if python_blocks(p)], ids=lambda p: p.name)
-def test_page_examples_run(page, tmp_path, monkeypatch):
+def test_page_examples_run(page, tmp_path, monkeypatch, request):
     monkeypatch.chdir(tmp_path)
+    if RUN_CHECKPOINT in page.read_text(encoding="utf-8"):
+        # the page reuses a trained run: the checkpoint of a short run of today's recipe
+        target = tmp_path / RUN_CHECKPOINT
+        target.parent.mkdir(parents=True)
+        shutil.copy(request.getfixturevalue("recipe_checkpoint"), target)
     monkeypatch.setenv("MPLBACKEND", "Agg")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -10,14 +10,7 @@ from formation import EnvConfig, FormationEnv
 from formation.control.shield import SafetyShield, check_shield_options, shielded, speed_limits
 from formation.evaluation.harness import evaluate
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is faster than several, and does not contend."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def straight(td):

@@ -362,16 +362,16 @@ def test_vector_env_matches_gymnasium_sync_vector_env():
 
 # ---------------------------------------------------------------------------------- example
 @pytest.mark.parametrize("with_checkpoint", [False, True], ids=["fresh", "checkpoint"])
-def test_interop_example_passes(capsys, tiny_checkpoint, recipe_sensing, with_checkpoint):
-    """The example, with a fresh policy and with a checkpoint of the recipe's observation
-    options on another formation than its training one (built by env_from_checkpoint)."""
+def test_interop_example_passes(capsys, recipe_checkpoint, with_checkpoint):
+    """The example, with a fresh policy and with the checkpoint of a short run of the recipe's
+    defaults on another formation than its training one (built by env_from_checkpoint)."""
     path = ROOT / "examples" / "pettingzoo_interop.py"
     spec = importlib.util.spec_from_file_location("pettingzoo_interop", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     args = ["--formation", "paper-9", "--seed", "2"]
     if with_checkpoint:
-        args += ["--checkpoint", str(tiny_checkpoint(env_config=recipe_sensing))]
+        args += ["--checkpoint", str(recipe_checkpoint)]
     with torch.random.fork_rng():
         assert module.main(args) == 0
     assert "OK" in capsys.readouterr().out

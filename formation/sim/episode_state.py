@@ -1,0 +1,80 @@
+"""The running episodes of a :class:`~formation.sim.env.FormationEnv`, as plain tensors.
+
+What a checkpoint needs to continue a run exactly where it stopped: every vehicle's state, the
+episode's formation and obstacles in every env, and the env's generator. Restoring them into an
+env built with the same formation, config and batch size continues the same episodes with the
+same random stream.
+
+Example:
+    >>> from formation import FormationEnv
+    >>> env = FormationEnv("paper-3", num_envs=2, seed=0)
+    >>> td = env.rand_step(env.reset())
+    >>> saved = episode_state(env)
+    >>> other = FormationEnv("paper-3", num_envs=2, seed=5)
+    >>> load_episode_state(other, saved)
+    >>> bool((observe_state(other) == observe_state(env)).all())
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["episode_state", "load_episode_state", "observe_state", "STATE_TENSORS"]
+
+STATE_TENSORS = (
+    "position",
+    "heading",
+    "speed",
+    "turn_rate",
+    "step_count",
+    "obstacles",
+    "follower_only_contact",
+    "_slot_distance",
+    "_slot_bearing",
+    "_half_width",
+    "_radius",
+    "_starts",
+    "_turn_range",
+)
+"""The env's tensors that change from episode to episode or step to step."""
+
+
+def episode_state(env) -> dict[str, torch.Tensor]:
+    """Copies of ``env``'s running state (:data:`STATE_TENSORS`, on the CPU) and its
+    generator's state (``"generator"``)."""
+    state = {name: getattr(env, name).detach().cpu().clone() for name in STATE_TENSORS}
+    state["generator"] = env.generator.get_state()
+    return state
+
+
+def load_episode_state(env, state: Mapping[str, torch.Tensor]) -> None:
+    """Continues the episodes of ``state`` (:func:`episode_state`) in ``env``.
+
+    Raises:
+        ValueError: ``state`` lacks a tensor, or one has another shape than ``env``'s (another
+            formation or batch size).
+    """
+    for name in (*STATE_TENSORS, "generator"):
+        if name not in state:
+            raise ValueError(f"the episode state has no {name!r}")
+    for name in STATE_TENSORS:
+        mine, theirs = getattr(env, name), state[name]
+        if tuple(mine.shape) != tuple(theirs.shape):
+            raise ValueError(
+                f"the episode state's {name!r} has shape {tuple(theirs.shape)}, this env's "
+                f"{tuple(mine.shape)}: restore it into an env of the same formation and num_envs"
+            )
+    for name in STATE_TENSORS:
+        setattr(env, name, state[name].to(device=env.device, dtype=getattr(env, name).dtype))
+    env.generator.set_state(state["generator"])
+
+
+def observe_state(env) -> TensorDictBase:
+    """The observation of ``env``'s current state, as a reset returns it (no rewards, no
+    event): what a collector carries into its next step."""
+    zeros = torch.zeros(env.num_envs, env.num_vehicles, dtype=torch.int64, device=env.device)
+    return env._observe(zeros, zeros[:, 0], terms=None)
