@@ -8,24 +8,17 @@ left). Its desired position is ``p*_j = p_P + d_j (cos(psi_P + beta_j), sin(psi_
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import random
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import yaml
 
-__all__ = [
-    "Follower",
-    "Formation",
-    "FormationError",
-    "LEFT",
-    "RIGHT",
-    "PRESETS",
-    "subtree_radius",
-]
+__all__ = ["Follower", "Formation", "FormationError", "LEFT", "RIGHT", "PRESETS", "subtree_radius"]
 
 LEFT = 3 * math.pi / 4
 """The paper's "Left" follower: behind the parent, 45 degrees off its backward axis, to the left."""
@@ -39,7 +32,7 @@ class FormationError(ValueError):
     """A formation that cannot be simulated: the message names the offending vehicle."""
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Follower:
     """One follower's slot.
 
@@ -91,14 +84,9 @@ class Formation:
         self.leader = str(leader)
         self.followers: tuple[Follower, ...] = tuple(followers)
         self.min_separation = float(min_separation)
-        self._validate()
-        names = self.names
-        self.parent_index = torch.tensor(
-            [names.index(f.parent) for f in self.followers], dtype=torch.long
-        )
+        self._validate()  # sets parent_index and levels
         self.distances = torch.tensor([f.distance for f in self.followers], dtype=torch.float32)
         self.bearings = torch.tensor([f.bearing for f in self.followers], dtype=torch.float32)
-        self.levels = torch.tensor([self._level(f.name) for f in self.followers], dtype=torch.long)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -121,15 +109,101 @@ class Formation:
         ``paper-9``, in its order; depth 3 has 27 vehicles, depth 4 has 81. Followers are named
         ``f1``, ``f2``, ... in group order.
         """
-        if int(depth) != depth or depth < 1:
+        if int(depth) != depth or depth < 1 or not distance > 0:
             raise FormationError(
-                f"recursive formation depth must be an integer >= 1, got {depth!r}"
+                f"a recursive formation needs an integer depth >= 1 and a distance > 0 m, got "
+                f"depth={depth!r}, distance={distance!r}"
             )
-        if not distance > 0:
-            raise FormationError(f"recursive formation distance must be > 0, got {distance!r}")
         raw = _recursive_followers("leader", int(depth), float(distance))
         rename = {f.name: f"f{i + 1}" for i, f in enumerate(raw)} | {"leader": "leader"}
         return cls([Follower(rename[f.name], rename[f.parent], f.distance, f.bearing) for f in raw])
+
+    @classmethod
+    def chain(
+        cls, num_vehicles: int, distance: float = 20.0, bearing: float = math.pi
+    ) -> Formation:
+        """Each vehicle follows the previous one: follower ``f{k}`` sits at ``distance`` (m) and
+        ``bearing`` (rad) from ``f{k-1}`` (``f1`` from the leader). ``bearing=pi`` is a single
+        file behind the leader, ``LEFT``/``RIGHT`` an echelon, ``pi/2`` a one-sided line abreast.
+
+        Example:
+            >>> Formation.chain(4).nominal_offsets()[:, 1].tolist()
+            [0.0, -20.0, -40.0, -60.0]
+        """
+        names = ["leader"] + [f"f{k}" for k in range(1, _count(num_vehicles))]
+        pairs = zip(names[:-1], names[1:], strict=True)
+        return cls([Follower(c, p, float(distance), float(bearing)) for p, c in pairs])
+
+    @classmethod
+    def line(cls, num_vehicles: int, spacing: float = 20.0) -> Formation:
+        """A line abreast, the leader in its middle: odd followers ``f1, f3, ...`` extend it to the
+        leader's left, even ones to its right, each at ``spacing`` (m) beside its inner
+        neighbour, which is its parent (bearing ``+-pi/2``). Its width is about
+        ``(num_vehicles - 1) * spacing``: ``line(5)`` has its slots 20 and 40 m to each side.
+        """
+        names = [f"f{k}" for k in range(1, _count(num_vehicles))]
+        sides = [math.pi / 2 * (-1) ** k for k in range(len(names))]  # f1 left, f2 right, ...
+        rows = zip(names, ["leader", "leader"] + names, sides, strict=False)  # f{k+2} follows f{k}
+        return cls([Follower(c, p, float(spacing), b) for c, p, b in rows])
+
+    @classmethod
+    def random(
+        cls,
+        num_vehicles: int,
+        seed: int = 0,
+        *,
+        distances: tuple[float, float] = (15.0, 40.0),
+        bearings: tuple[float, float] = (math.pi / 2, math.pi),
+        max_depth: int | None = None,
+        min_separation: float = 10.0,
+        max_tries: int = 100,
+    ) -> Formation:
+        """A random valid tree of ``num_vehicles``, the same for the same arguments.
+
+        Followers ``f1, f2, ...`` are placed in turn, each with a parent drawn uniformly among
+        the vehicles placed before it (the leader included) whose level is below ``max_depth``,
+        a distance uniform in ``distances`` (m) and a bearing whose size is uniform in
+        ``bearings`` (rad, in ``[0, pi]``), on the left (+) or right (-) with equal odds: the
+        default puts every slot beside or behind its parent, ``(0, pi)`` anywhere. A follower
+        whose slot comes within ``min_separation`` (m) of another vehicle's is drawn again, its
+        parent too, at most ``max_tries`` times. The draws come from a ``random.Random(seed)``.
+
+        Raises:
+            FormationError: arguments out of range, or a follower that found no free slot in
+                ``max_tries`` draws (the message names it and the bounds).
+
+        Example:
+            >>> Formation.random(12, seed=3) == Formation.random(12, seed=3)
+            True
+        """
+        n = _count(num_vehicles)
+        (d_lo, d_hi), (b_lo, b_hi) = map(float, distances), map(float, bearings)
+        ok = 0 < d_lo <= d_hi < math.inf and 0 <= b_lo <= b_hi <= math.pi and min_separation >= 0
+        if not ok or max_tries < 1 or (max_depth is not None and max_depth < 1):
+            raise FormationError(
+                "Formation.random: need 0 < distances[0] <= distances[1], 0 <= bearings[0] <= "
+                "bearings[1] <= pi, min_separation >= 0, max_tries >= 1, max_depth >= 1 or None"
+            )
+        rng, rows, points, levels = random.Random(seed), [], [(0.0, 0.0)], [0]
+        for k in range(1, n):
+            parents = [i for i, level in enumerate(levels) if level < (max_depth or n)]
+            for _ in range(max_tries):
+                p, d = rng.choice(parents), rng.uniform(d_lo, d_hi)
+                bearing = rng.choice((1.0, -1.0)) * rng.uniform(b_lo, b_hi)
+                xy = (points[p][0] - d * math.sin(bearing), points[p][1] + d * math.cos(bearing))
+                # the margin keeps the constructor's float32 check of the same gaps passing
+                if all(math.dist(xy, q) >= min_separation + 1e-3 for q in points):
+                    break
+            else:
+                raise FormationError(
+                    f"Formation.random: follower f{k} of {n} found no slot {min_separation} m from "
+                    f"the others in {max_tries} draws (distances {distances} m, bearings {bearings}"
+                    f" rad, max_depth {max_depth}): allow more depth, room or fewer vehicles"
+                )
+            rows.append(Follower(f"f{k}", f"f{p}" if p else "leader", d, bearing))
+            points.append(xy)
+            levels.append(levels[p] + 1)
+        return cls(rows, min_separation=min_separation)
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Formation:
@@ -146,8 +220,7 @@ class Formation:
         """
         if not isinstance(data, Mapping):
             raise FormationError(f"a formation must be a mapping, got {type(data).__name__}")
-        unknown = set(data) - {"leader", "followers", "min_separation"}
-        if unknown:
+        if unknown := set(data) - {"leader", "followers", "min_separation"}:
             raise FormationError(
                 f"unknown formation key(s) {sorted(unknown)}; "
                 "expected 'leader', 'followers', 'min_separation'"
@@ -181,14 +254,8 @@ class Formation:
 
     def to_dict(self) -> dict:
         """The inverse of :meth:`from_dict` (bearings in rad)."""
-        return {
-            "leader": self.leader,
-            "min_separation": self.min_separation,
-            "followers": [
-                {"name": f.name, "parent": f.parent, "distance": f.distance, "bearing": f.bearing}
-                for f in self.followers
-            ],
-        }
+        rows = [dataclasses.asdict(f) for f in self.followers]  # name, parent, distance, bearing
+        return {"leader": self.leader, "min_separation": self.min_separation, "followers": rows}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -219,8 +286,7 @@ class Formation:
         offsets = torch.zeros(self.num_vehicles, 2, dtype=torch.float64)
         heading = math.pi / 2
         for j in self._topological_order():
-            f = self.followers[j]
-            p = int(self.parent_index[j])
+            f, p = self.followers[j], int(self.parent_index[j])
             offsets[j + 1, 0] = offsets[p, 0] + f.distance * math.cos(heading + f.bearing)
             offsets[j + 1, 1] = offsets[p, 1] + f.distance * math.sin(heading + f.bearing)
         return offsets.to(torch.float32)
@@ -268,24 +334,19 @@ class Formation:
                 raise FormationError(f"followers must be Follower objects, got {f!r}")
             if f.name in seen:
                 if f.name == self.leader:
-                    raise FormationError(
-                        f"follower {f.name!r} has the leader's name: a formation has exactly one "
-                        "leader"
-                    )
+                    raise FormationError(f"follower {f.name!r} has the leader's name")
                 raise FormationError(f"two vehicles are named {f.name!r}")
             seen.add(f.name)
         for f in self.followers:
             if f.parent not in seen:
                 raise FormationError(f"follower {f.name!r}: unknown parent {f.parent!r}")
-            if f.parent == f.name:
-                raise FormationError(f"follower {f.name!r} is its own parent (a cycle)")
             if not (math.isfinite(f.distance) and f.distance > 0):
                 raise FormationError(
                     f"follower {f.name!r}: slot distance must be > 0 m, got {f.distance!r}"
                 )
             if not math.isfinite(f.bearing):
                 raise FormationError(f"follower {f.name!r}: bearing must be finite")
-        parent = {f.name: f.parent for f in self.followers}
+        parent, levels = {f.name: f.parent for f in self.followers}, []
         for f in self.followers:
             path, node = [f.name], f.parent
             while node != self.leader:
@@ -296,12 +357,13 @@ class Formation:
                     )
                 path.append(node)
                 node = parent[node]
+            levels.append(len(path))
+        self.levels = torch.tensor(levels, dtype=torch.long)
         self.parent_index = torch.tensor(
             [self.names.index(f.parent) for f in self.followers], dtype=torch.long
         )
         offsets = self.nominal_offsets().to(torch.float64)
-        gap = torch.cdist(offsets, offsets)
-        gap.fill_diagonal_(float("inf"))
+        gap = torch.cdist(offsets, offsets).fill_diagonal_(math.inf)
         i, j = divmod(int(torch.argmin(gap)), self.num_vehicles)
         if float(gap[i, j]) < self.min_separation:
             a, b = sorted((i, j))
@@ -311,27 +373,8 @@ class Formation:
             )
 
     def _topological_order(self) -> list[int]:
-        """Follower indices ordered so that every parent comes before its children."""
-        order: list[int] = []
-        placed = {0}
-        pending = list(range(self.num_followers))
-        while pending:
-            rest = [j for j in pending if int(self.parent_index[j]) not in placed]
-            for j in pending:
-                if int(self.parent_index[j]) in placed:
-                    order.append(j)
-            placed.update(j + 1 for j in order)
-            if len(rest) == len(pending):  # unreachable after validation
-                raise FormationError("formation has a cycle")
-            pending = rest
-        return order
-
-    def _level(self, name: str) -> int:
-        parent = {f.name: f.parent for f in self.followers}
-        level, node = 0, name
-        while node != self.leader:
-            node, level = parent[node], level + 1
-        return level
+        """Follower indices by tree level (parents before children), in group order."""
+        return sorted(range(self.num_followers), key=lambda j: int(self.levels[j]))
 
 
 def subtree_radius(offsets: torch.Tensor, parent: torch.Tensor, depth: int) -> torch.Tensor:
@@ -356,13 +399,18 @@ def subtree_radius(offsets: torch.Tensor, parent: torch.Tensor, depth: int) -> t
     return radius
 
 
+def _count(num_vehicles: int) -> int:
+    if isinstance(num_vehicles, bool) or int(num_vehicles) != num_vehicles or num_vehicles < 2:
+        raise FormationError(f"a formation needs an integer >= 2 vehicles, got {num_vehicles!r}")
+    return int(num_vehicles)
+
+
 def _follower_from_dict(i: int, entry: object) -> Follower:
     if not isinstance(entry, Mapping):
         raise FormationError(f"followers[{i}] must be a mapping, got {entry!r}")
     name = entry.get("name", f"follower_{i}")
     allowed = {"name", "parent", "distance", "type", "bearing", "bearing_deg"}
-    unknown = set(entry) - allowed
-    if unknown:
+    if unknown := set(entry) - allowed:
         raise FormationError(
             f"follower {name!r}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}"
         )
@@ -384,9 +432,8 @@ def _follower_from_dict(i: int, entry: object) -> Follower:
         bearing = _number(name, "bearing", entry["bearing"])
     else:
         bearing = math.radians(_number(name, "bearing_deg", entry["bearing_deg"]))
-    return Follower(
-        str(name), str(entry["parent"]), _number(name, "distance", entry["distance"]), bearing
-    )
+    distance = _number(name, "distance", entry["distance"])
+    return Follower(str(name), str(entry["parent"]), distance, bearing)
 
 
 def _number(name: str, key: str, value: object) -> float:
@@ -441,12 +488,9 @@ def as_formation(formation: Formation | str | Mapping | Iterable) -> Formation:
     if isinstance(formation, Formation):
         return formation
     if isinstance(formation, str | Path):
-        text = str(formation)
-        if text in PRESETS:
-            return Formation.preset(text)
-        if Path(text).suffix.lower() in (".yaml", ".yml", ".json"):
-            return Formation.from_file(text)
-        return Formation.preset(text)  # raises with the list of presets
+        if Path(formation).suffix.lower() in (".yaml", ".yml", ".json"):
+            return Formation.from_file(formation)
+        return Formation.preset(str(formation))  # raises with the list of presets
     if isinstance(formation, Mapping):
         return Formation.from_dict(formation)
     raise FormationError(

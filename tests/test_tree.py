@@ -208,3 +208,30 @@ def test_shipped_formation_files_are_none_of_the_presets(path):
                 preset.nominal_offsets().sort(dim=0).values, slots.sort(dim=0).values, atol=0.5
             )
             assert not same, f"{path.name} has the slots of {name}"
+
+
+def test_chain_follows_the_previous_vehicle():
+    chain = Formation.chain(5, 25.0, LEFT)
+    assert [f.parent for f in chain.followers] == ["leader", "f1", "f2", "f3"]
+    assert chain.depth == 4 and chain.levels.tolist() == [1, 2, 3, 4]
+    step = 25.0 / math.sqrt(2)
+    expected = torch.tensor([[-k * step, -k * step] for k in range(5)])
+    assert torch.allclose(chain.nominal_offsets(), expected, atol=1e-3)
+    assert Formation.chain(3).nominal_offsets()[:, 1].tolist() == [0.0, -20.0, -40.0]
+    with pytest.raises(FormationError, match="integer >= 2 vehicles"):
+        Formation.chain(1)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 9])
+def test_line_abreast_spreads_both_ways_from_the_leader(n):
+    line = Formation.line(n, 30.0)
+    offsets = line.nominal_offsets()
+    assert torch.allclose(offsets[:, 1], torch.zeros(n), atol=1e-4)  # all abreast
+    xs = sorted(round(float(x)) for x in offsets[:, 0])
+    assert xs == sorted(30 * ((k + 1) // 2) * (-1) ** k for k in range(n))  # f1 left (west)
+    for f in line.followers:  # each follows its inner neighbour
+        inner = line.names.index(f.parent)
+        assert abs(float(offsets[inner, 0])) == pytest.approx(
+            abs(float(offsets[line.names.index(f.name), 0])) - 30.0, abs=1e-3
+        )
+    assert line.half_width() == pytest.approx(30.0 * (n // 2), abs=1e-3)

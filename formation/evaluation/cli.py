@@ -10,10 +10,13 @@ Examples::
         --render plots/ --layout 3
     python -m formation.evaluate --policy classical --env obstacles.min_obstacles=0 \\
         --env obstacles.max_obstacles=0 --max-steps 200
+    python -m formation.evaluate --policy classical --suite dense --num-layouts 50 --shield
 
 It prints the :func:`~formation.evaluation.tables.to_markdown` table of one
 :func:`~formation.evaluation.harness.evaluate` per formation, in the checkpoint's own physics
-(its stored env config, training-only randomisation off) with the ``--env`` changes on top.
+(its stored env config, training-only randomisation off) with the ``--env`` changes on top;
+with ``--suite`` one per entry of that robustness suite
+(:func:`~formation.evaluation.suites.run_suite`), each entry's changes on top of those.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from formation.control.shield import check_shield_options
 from formation.evaluation.harness import evaluate
 from formation.evaluation.policies import policy_label, spec_env_config
 from formation.evaluation.rollout import record_episode
+from formation.evaluation.suites import SUITES, run_suite, suite_markdown
 from formation.evaluation.tables import to_markdown
 from formation.sim.events import Event
 from formation.tree import PRESETS, FormationError, as_formation
@@ -104,8 +108,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--formation",
         nargs="+",
-        default=["paper-3"],
-        help=f"preset(s) ({', '.join(sorted(PRESETS))}) or YAML/JSON formation file(s)",
+        help=f"preset(s) ({', '.join(sorted(PRESETS))}) or YAML/JSON formation file(s) "
+        "(default paper-3)",
+    )
+    p.add_argument(
+        "--suite",
+        choices=list(SUITES),
+        help="a robustness suite (formation.evaluation.suites) instead of --formation: its "
+        "formations, each with its env changes on top of --env",
     )
     p.add_argument("--num-layouts", type=int, default=None, help="default: the whole bank")
     p.add_argument("--bank-offset", type=int, default=0)
@@ -162,7 +172,7 @@ def _shield(args, parser: argparse.ArgumentParser) -> dict | None:
 def _formations(args, parser: argparse.ArgumentParser) -> list[tuple[str, object]]:
     """``(table label, Formation)`` of every ``--formation``."""
     formations = []
-    for name in args.formation:
+    for name in args.formation or ["paper-3"]:
         try:
             tree = as_formation(name)
         except FormationError as err:
@@ -217,6 +227,36 @@ def _render(spec, formations, config: EnvConfig, shield: dict | None, args) -> N
         print(f"wrote {stem}.png and {stem}.gif ({Event(episode['event']).name.lower()})")
 
 
+def _run_suite(spec, config: EnvConfig, shield: dict | None, args) -> int:
+    """``--suite``: the table of every entry, and on stderr the formations refused (status 1
+    when there are any)."""
+    try:
+        rows = run_suite(
+            spec,
+            args.suite,
+            config=config,
+            num_layouts=args.num_layouts,
+            bank_offset=args.bank_offset,
+            device=args.device,
+            settle_time=args.settle_time,
+            return_episodes=args.episodes,
+            leader_policy=args.leader_policy,
+            shield=shield,
+        )
+    except (ValueError, RuntimeError, KeyError) as err:
+        print(f"error: evaluating {spec} on suite {args.suite}: {err}", file=sys.stderr)
+        return 1
+    table = suite_markdown(rows)
+    print(table, end="")
+    _write(rows, table, args)
+    refused = [r for r in rows if "refused" in r]
+    for r in refused:
+        print(
+            f"error: suite {args.suite}: {r['formation']} refused: {r['refused']}", file=sys.stderr
+        )
+    return 1 if refused else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line; returns the exit status (argument errors exit with 2)."""
     parser = _parser()
@@ -229,6 +269,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.leader_policy is not None and args.render is not None:
         parser.error("--render draws the policy alone: leave out --leader-policy")
     shield = _shield(args, parser)
+    if args.suite is not None:
+        if args.formation is not None or args.render is not None:
+            parser.error("--suite evaluates its own formations: leave out --formation, --render")
+        return _run_suite(spec, _env_config(args, parser, spec), shield, args)
     formations = _formations(args, parser)
     config = _env_config(args, parser, spec)
     results = []
