@@ -4,7 +4,8 @@ A vehicle collides with a disc when its own disc overlaps the obstacle at the ne
 (``OBSTACLE``) or when the straight chord of its step passes within ``r + radius`` of the
 disc's centre (``ROUTE``); two vehicles collide when their closest approach over the step,
 both moving linearly, is below ``2 r`` (``VEHICLE``); a vehicle whose disc leaves the map is
-``OUT_OF_MAP``. All vehicles, pairs and envs are checked at once.
+``OUT_OF_MAP``. All vehicles, pairs and envs are checked at once; large formations pair only
+the vehicles near each other (:mod:`formation.sim.neighbours`), with the same events.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import torch
 
 from formation.sim.events import Event
 from formation.sim.geometry import closest_approach_distance_sq, segment_point_distance_sq
+from formation.sim.neighbours import use_grid, vehicle_hits
+from formation.sim.sensing import pairwise_offsets
 
 __all__ = ["VehiclePairs", "disc_contact", "touches_discs", "collision_codes", "episode_events"]
 
@@ -20,15 +23,39 @@ __all__ = ["VehiclePairs", "disc_contact", "touches_discs", "collision_codes", "
 class VehiclePairs:
     """The vehicle pairs ``i < j`` of an ``n``-vehicle formation and which vehicles each
     involves: ``i``, ``j``, ``flat`` (``i * n + j``) ``(P,)`` and ``members`` ``(P, n)`` (1 where
-    the pair holds the vehicle)."""
+    the pair holds the vehicle). Built at first use: formations that use the grid
+    (:func:`~formation.sim.neighbours.use_grid`) never need them."""
 
     def __init__(self, n: int, device: torch.device | str) -> None:
-        self.i, self.j = torch.triu_indices(n, n, 1, device=device)
-        self.flat = self.i * n + self.j
-        self.members = torch.zeros(self.i.numel(), n, device=device)
-        pairs = torch.arange(self.i.numel(), device=device)
-        self.members[pairs, self.i] = 1.0
-        self.members[pairs, self.j] = 1.0
+        self.n, self.device = n, device
+        self._built: tuple[torch.Tensor, ...] | None = None
+
+    def _build(self) -> tuple[torch.Tensor, ...]:
+        if self._built is None:
+            n, device = self.n, self.device
+            i, j = torch.triu_indices(n, n, 1, device=device)
+            members = torch.zeros(i.numel(), n, device=device)
+            pairs = torch.arange(i.numel(), device=device)
+            members[pairs, i] = 1.0
+            members[pairs, j] = 1.0
+            self._built = (i, j, i * n + j, members)
+        return self._built
+
+    @property
+    def i(self) -> torch.Tensor:
+        return self._build()[0]
+
+    @property
+    def j(self) -> torch.Tensor:
+        return self._build()[1]
+
+    @property
+    def flat(self) -> torch.Tensor:
+        return self._build()[2]
+
+    @property
+    def members(self) -> torch.Tensor:
+        return self._build()[3]
 
 
 def disc_contact(
@@ -71,7 +98,7 @@ def collision_codes(
     pos: torch.Tensor,
     discs: torch.Tensor,
     surface: torch.Tensor,
-    pairwise: tuple[torch.Tensor, torch.Tensor],
+    pairwise: tuple[torch.Tensor, torch.Tensor] | None,
     pairs: VehiclePairs,
     vehicle_radius: float,
     map_half_size: float,
@@ -84,22 +111,27 @@ def collision_codes(
         old_pos, pos: ``(B, n, 2)`` positions before and after the step, m.
         discs: ``(B, m, 3)`` the discs that end an episode.
         surface: ``(B, n)`` from each new position to the nearest surface of ``discs``, m.
-        pairwise: :func:`~formation.sim.sensing.pairwise_offsets` of ``pos``.
+        pairwise: :func:`~formation.sim.sensing.pairwise_offsets` of ``pos`` (None: computed
+            here if needed; formations that use the grid,
+            :func:`~formation.sim.neighbours.vehicle_hits`, do without).
         pairs: the formation's :class:`VehiclePairs`.
         vehicle_radius, map_half_size: m.
     """
     r = vehicle_radius
     at_next, along = disc_contact(old_pos, pos, discs, surface, r)
-    i, j, flat = pairs.i, pairs.j, pairs.flat
-    x0, y0 = old_pos[..., 0], old_pos[..., 1]
-    gap_sq = closest_approach_distance_sq(  # (B, pairs)
-        x0.index_select(1, i) - x0.index_select(1, j),
-        y0.index_select(1, i) - y0.index_select(1, j),
-        pairwise[0].flatten(1).index_select(1, flat),
-        pairwise[1].flatten(1).index_select(1, flat),
-    )
-    hit_pair = (gap_sq < 4 * r * r).to(pos.dtype)
-    hit_vehicle = (hit_pair @ pairs.members) > 0
+    hit_vehicle = vehicle_hits(old_pos, pos, r) if use_grid(pos.shape[-2]) else None
+    if hit_vehicle is None:  # every pair
+        px, py = pairwise if pairwise is not None else pairwise_offsets(pos)
+        i, j, flat = pairs.i, pairs.j, pairs.flat
+        x0, y0 = old_pos[..., 0], old_pos[..., 1]
+        gap_sq = closest_approach_distance_sq(  # (B, pairs)
+            x0.index_select(1, i) - x0.index_select(1, j),
+            y0.index_select(1, i) - y0.index_select(1, j),
+            px.flatten(1).index_select(1, flat),
+            py.flatten(1).index_select(1, flat),
+        )
+        hit_pair = (gap_sq < 4 * r * r).to(pos.dtype)
+        hit_vehicle = (hit_pair @ pairs.members) > 0
     outside = (pos.abs() > map_half_size - r).any(-1)
     code = torch.zeros(at_next.shape, dtype=torch.int64, device=pos.device)
     for event, hit in (

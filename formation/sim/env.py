@@ -25,12 +25,8 @@ from formation.sim.events import Event
 from formation.sim.features import observations
 from formation.sim.formations import draw_formations, slot_positions, start_positions
 from formation.sim.geometry import planar_norm
-from formation.sim.layouts import (
-    clear_starts,
-    explicit_layout,
-    fixed_layouts,
-    sample_layouts,
-)
+from formation.sim.layouts import clear_starts, explicit_layout, fixed_layouts, sample_layouts
+from formation.sim.neighbours import use_grid
 from formation.sim.outputs import pack
 from formation.sim.rewards import RewardInputs, reward_terms
 from formation.sim.sensing import (
@@ -359,6 +355,7 @@ class FormationEnv(EnvBase):
                 distance=offsets.distance.masked_fill(self._leader_blind, math.inf)
             )
         block, nearest = sense_obstacles(position, heading, obstacles, self.config, offsets)
+        with_pairwise = with_pairwise and not use_grid(self.num_vehicles)  # grid: no pairs
         pairwise = pairwise_offsets(position) if with_pairwise else None
         return Senses(offsets, block, nearest, pairwise)
 

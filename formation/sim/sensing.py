@@ -14,6 +14,7 @@ import torch
 
 from formation.config import EnvConfig
 from formation.sim.geometry import body_components, smallest_k
+from formation.sim.neighbours import nearest_others, use_grid
 
 __all__ = [
     "ObstacleOffsets",
@@ -144,6 +145,11 @@ def neighbour_features(
 ) -> torch.Tensor:
     """Every follower's nearest ``K' = num_sensed_neighbours`` other vehicles within range.
 
+    Of two vehicles at the same distance, the lower index comes first. Formations of
+    :data:`~formation.sim.neighbours.GRID_MIN_VEHICLES` or more search a grid
+    (:func:`~formation.sim.neighbours.nearest_others`), smaller ones every pair; both give the
+    same block.
+
     Args:
         position: ``(B, n, 2)`` all vehicles, the leader first, m.
         heading: ``(B, n)`` rad.
@@ -157,19 +163,40 @@ def neighbour_features(
     """
     rng, k = config.sensing.sensing_range, config.sensing.num_sensed_neighbours
     n = position.shape[-2]
+    nearest = nearest_others(position, k, rng) if use_grid(n) else None
+    if nearest is not None:
+        index, empty = nearest
+        x, y = position[..., 0], position[..., 1]
+        b = index.shape[0]
+        px = x[:, 1:].unsqueeze(-1) - x.gather(1, index.view(b, -1)).view(index.shape)
+        py = y[:, 1:].unsqueeze(-1) - y.gather(1, index.view(b, -1)).view(index.shape)
+        itself = torch.where(empty, torch.inf, 0.0)
+        return _neighbour_block(px, py, torch.addcmul(px * px, py, py) + itself, heading, rng)
     px, py = pairwise if pairwise is not None else pairwise_offsets(position)
     px, py = px[:, 1:], py[:, 1:]  # rows: followers; p_follower - p_other
     itself = torch.zeros(n - 1, n, dtype=position.dtype, device=position.device)
     itself[torch.arange(n - 1), torch.arange(1, n)] = float("inf")
-    dist_sq, index = smallest_k(_pad_last(torch.addcmul(px * px, py, py) + itself, k), k)
+    values = _pad_last(torch.addcmul(px * px, py, py) + itself, k)
+    if k <= 2:  # ties: the first minimum, the lower index
+        dist_sq, index = smallest_k(values, k)
+    else:  # a stable sort, for the same order of ties
+        index = torch.sort(values, dim=-1, stable=True).indices[..., :k]
+        dist_sq = torch.gather(values, -1, index)
     index = index.clamp_max(n - 1)
+    return _neighbour_block(
+        torch.gather(px, -1, index), torch.gather(py, -1, index), dist_sq, heading, rng
+    )
+
+
+def _neighbour_block(
+    px: torch.Tensor, py: torch.Tensor, dist_sq: torch.Tensor, heading: torch.Tensor, rng: float
+) -> torch.Tensor:
+    """The neighbour block from the sensed vehicles' ``p_follower - p_other`` ``(B, N, K')``
+    each (m) and their squared distances (m^2, ``inf`` or beyond ``rng ** 2``: nothing)."""
     found = dist_sq < rng * rng
-    scale = found.to(position.dtype) / -rng  # relative position = p_other - p_follower
+    scale = found.to(px.dtype) / -rng  # relative position = p_other - p_follower
     forward, left = body_components(
-        torch.gather(px, -1, index),
-        torch.gather(py, -1, index),
-        torch.cos(heading[:, 1:]).unsqueeze(-1),
-        torch.sin(heading[:, 1:]).unsqueeze(-1),
+        px, py, torch.cos(heading[:, 1:]).unsqueeze(-1), torch.sin(heading[:, 1:]).unsqueeze(-1)
     )
     distance = dist_sq.sqrt().clamp_max(rng) / rng
     return torch.cat((forward * scale, left * scale, distance), dim=-1)
