@@ -3,6 +3,7 @@
     python recipes/ddpg_formation.py                      # train on paper-3, evaluate 3/5/9/27
     python recipes/ddpg_formation.py collector.total_frames=64000 eval.render=false
     python recipes/ddpg_formation.py checkpoint.resume=outputs/<run>/checkpoint.pt
+    python recipes/ddpg_formation.py collector.workers=2 collector.sync=false   # 2 env processes
 
 Every vehicle acts on its own local observation; the leader group and the follower group each
 have one actor and one critic (``MultiAgentMLP``, ``share_params=True``, ``centralized=False``),
@@ -34,10 +35,17 @@ from torchrl.record.loggers import get_logger
 from formation.models import NetworkConfig
 from formation.training.budget import RunBudget
 from formation.training.checkpointing import TrainState, resume, save_checkpoint
-from formation.training.learner import make_learners, make_training_env
+from formation.training.collectors import EnvFactory, PolicyFactory, make_collector
+from formation.training.learner import annealing_steps, make_learners, make_training_env
 from formation.training.loop import Schedule, train, validate
 from formation.training.report import classical_rows, write_report
-from formation.training.schema import check_config, env_config, register_schema, shield_config
+from formation.training.schema import (
+    check_config,
+    collector_options,
+    env_config,
+    register_schema,
+    shield_config,
+)
 
 register_schema()
 
@@ -56,6 +64,11 @@ def setup(cfg: DictConfig) -> Path:
     return out
 
 
+def iterations(cfg: DictConfig) -> int:
+    """The run's collector iterations (the noise anneals over a share of them)."""
+    return math.ceil(cfg.collector.total_frames / cfg.collector.frames_per_batch)
+
+
 def build(cfg: DictConfig):
     """The training env, both groups' learners and the exploration policy."""
     env = make_training_env(
@@ -69,7 +82,7 @@ def build(cfg: DictConfig):
     learners, explore = make_learners(
         env,
         NetworkConfig(**OmegaConf.to_container(cfg.network)),
-        iterations=math.ceil(cfg.collector.total_frames / cfg.collector.frames_per_batch),
+        iterations=iterations(cfg),
         sigma_init=cfg.exploration.sigma_init,
         sigma_end=cfg.exploration.sigma_end,
         annealing_fraction=cfg.exploration.annealing_fraction,
@@ -126,6 +139,42 @@ def make_logger(cfg: DictConfig, out: Path):
     return get_logger(cfg.logger.backend, str(out / "logs"), cfg.logger.exp_name, **kwargs)
 
 
+def collection(cfg: DictConfig, env, explore):
+    """The collector of ``collector.workers`` / ``sync`` / ``backend``, bound to all but the
+    frames left (``formation.training.collectors``): the workers build their env and policy
+    from these factories."""
+    workers = cfg.collector.workers
+    return functools.partial(
+        make_collector,
+        collector_options(cfg),
+        env,
+        explore,
+        env_factory=EnvFactory(
+            cfg.env.formation,
+            cfg.env.num_envs // workers,
+            env.base_env.config,
+            seed=cfg.seed,
+            device=cfg.device,
+            teacher=cfg.loss.teacher_weight > 0,
+        ),
+        policy_factory=PolicyFactory(
+            cfg.env.formation,
+            env.base_env.config,
+            NetworkConfig(**OmegaConf.to_container(cfg.network)),
+            sigma_init=cfg.exploration.sigma_init,
+            sigma_end=cfg.exploration.sigma_end,
+            annealing_num_steps=annealing_steps(
+                iterations(cfg), cfg.exploration.annealing_fraction
+            ),
+            device=cfg.device,
+        ),
+        frames_per_batch=cfg.collector.frames_per_batch,
+        seed=cfg.seed,
+        device=cfg.device,
+        num_threads=cfg.threads if cfg.threads > 0 else None,
+    )
+
+
 def train_loop(cfg: DictConfig, out: Path, env, explore, learners, state, budget, save) -> dict:
     """Trains from ``state`` to ``collector.total_frames`` (or the budget's end); returns the
     timing."""
@@ -164,6 +213,7 @@ def train_loop(cfg: DictConfig, out: Path, env, explore, learners, state, budget
         device=cfg.device,
         logger=make_logger(cfg, out),
         progress=progress,
+        make_collector=collection(cfg, env, explore),
     )
     if progress is not None:
         progress.close()

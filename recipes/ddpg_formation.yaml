@@ -42,6 +42,14 @@ collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
   total_frames: 1088000      # env steps of training
   init_random_frames: 6400   # first env steps taken with uniform random actions
+  workers: 1                 # env processes (1: the training process steps the env itself); each steps env.num_envs / workers formations
+  sync: true                 # with workers > 1: true waits for every worker each iteration (same seed, same run); false learns while they collect
+  backend: local             # local (this machine's processes) | ray (a Ray cluster: pip install -e ".[distributed]")
+  ray:                       # backend=ray only
+    address: null            # ray.init address: null: the cluster `ray start` runs on this machine, else a new local one; auto; ray://host:10001
+    num_cpus: 1              # CPUs each worker reserves
+    num_gpus: 0              # GPUs each worker reserves
+    memory_mb: 0             # memory each worker reserves, MiB (0: none)
 
 buffer:
   memory_size: 100000        # transitions kept per group [paper]

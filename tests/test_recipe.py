@@ -288,12 +288,25 @@ def _messages(err: BaseException) -> str:
         ("shield.horizon=3", "Key 'horizon' not in 'ShieldSection'"),
         ("optim.fused=false", "Key 'fused' not in 'OptimSection'"),  # a deleted option
         ("env.mix_formations=[]", "Key 'mix_formations' not in 'EnvSection'"),
+        ("collector.workers=0", "collector.workers must be > 0"),
+        ("collector.workers=3", "env.num_envs (64) must be a multiple of collector.workers (3)"),
+        ("collector.backend=mpi", "collector.backend must be one of"),
+        ("collector.ray.adress=auto", "Key 'adress' not in 'RaySection'"),
+        ("collector.ray.num_cpus=-1", "collector.ray.num_cpus, num_gpus and memory_mb"),
     ],
 )
 def test_a_bad_config_is_named(override, message):
     with pytest.raises(Exception) as info:  # noqa: PT011 - Hydra's, TypeError or ValueError
         recipe.check_config(config(override))
     assert message in _messages(info.value)
+
+
+def test_sync_workers_split_the_frames_per_batch():
+    with pytest.raises(ValueError, match=r"frames_per_batch \(645\) must be a multiple"):
+        recipe.check_config(config("collector.workers=2", "collector.frames_per_batch=645"))
+    recipe.check_config(  # async: each iteration is one worker's 645 frames
+        config("collector.workers=2", "collector.frames_per_batch=645", "collector.sync=false")
+    )
 
 
 def test_the_recipe_builds_what_its_config_says():

@@ -28,7 +28,15 @@ from formation.sim.env import FormationEnv
 from formation.training.losses import ForeachSoftUpdate, PreactivationPenaltyDDPGLoss, group_keys
 from formation.training.teacher import TEACHER_KEY, ClassicalFollowerLabels
 
-__all__ = ["GroupLearner", "make_training_env", "make_learners", "make_loss", "group_batch"]
+__all__ = [
+    "GroupLearner",
+    "make_training_env",
+    "make_learners",
+    "make_exploration",
+    "annealing_steps",
+    "make_loss",
+    "group_batch",
+]
 
 
 def make_training_env(
@@ -91,6 +99,42 @@ def make_loss(
     loss.set_keys(**group_keys(group))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return loss
+
+
+def annealing_steps(iterations: int, annealing_fraction: float) -> int:
+    """The noise's annealing length, iterations: ``annealing_fraction`` of the run's."""
+    return max(1, int(annealing_fraction * iterations))
+
+
+def make_exploration(
+    base: FormationEnv,
+    actors: Mapping[str, TensorDictModuleBase],
+    *,
+    sigma_init: float,
+    sigma_end: float,
+    annealing_num_steps: int,
+    device: str = "cpu",
+) -> tuple[dict[str, AdditiveGaussianModule], TensorDictSequential]:
+    """Each group's Gaussian noise and the exploration policy: per group its actor, then its
+    noise (no random draw: the actors are given, the noise's buffers are constants).
+
+    The trainer builds it on its own actors; a collector worker builds the same structure
+    (:class:`~formation.training.collectors.PolicyFactory`) and receives the trainer's weights,
+    the noise's ``sigma`` buffers included.
+    """
+    noise = {
+        g: AdditiveGaussianModule(
+            spec=base.full_action_spec_unbatched[g, "action"],
+            sigma_init=sigma_init,
+            sigma_end=sigma_end,
+            annealing_num_steps=annealing_num_steps,
+            action_key=(g, "action"),
+            device=device,
+        )
+        for g in GROUPS
+    }
+    explore = TensorDictSequential(*(TensorDictSequential(actors[g], noise[g]) for g in GROUPS))
+    return noise, explore
 
 
 @dataclass
@@ -222,18 +266,14 @@ def make_learners(
     base = env.base_env
     actors = {g: make_actor(base, g, net) for g in GROUPS}
     critics = {g: make_critic(base, g, net) for g in GROUPS}
-    noise = {
-        g: AdditiveGaussianModule(
-            spec=base.full_action_spec_unbatched[g, "action"],
-            sigma_init=sigma_init,
-            sigma_end=sigma_end,
-            annealing_num_steps=max(1, int(annealing_fraction * iterations)),
-            action_key=(g, "action"),
-            device=device,
-        )
-        for g in GROUPS
-    }
-    explore = TensorDictSequential(*(TensorDictSequential(actors[g], noise[g]) for g in GROUPS))
+    noise, explore = make_exploration(
+        base,
+        actors,
+        sigma_init=sigma_init,
+        sigma_end=sigma_end,
+        annealing_num_steps=annealing_steps(iterations, annealing_fraction),
+        device=device,
+    )
     with torch.no_grad():  # materialise every network once on a real TensorDict
         explore(env.reset())
     learners = {}

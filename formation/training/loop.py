@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
+from torchrl.collectors import BaseCollector, Collector
 from torchrl.envs import TransformedEnv
 
 from formation.config import EnvConfig
@@ -26,6 +26,7 @@ from formation.models import GROUPS
 from formation.sim.events import Event
 from formation.training.budget import RunBudget
 from formation.training.checkpointing import TrainState
+from formation.training.collectors import update_weights
 from formation.training.learner import GroupLearner
 
 __all__ = ["Schedule", "train", "validate", "episode_scalars"]
@@ -148,6 +149,7 @@ def train(
     device: str = "cpu",
     logger=None,
     progress=None,
+    make_collector: Callable[..., BaseCollector] | None = None,
 ) -> dict:
     """Trains until ``schedule.total_frames`` or until ``budget`` is exhausted.
 
@@ -166,6 +168,10 @@ def train(
         device: the collector's device.
         logger: a TorchRL logger, or None.
         progress: a tqdm bar, or None.
+        make_collector: ``make_collector(total_frames=, init_random_frames=, iteration=)``
+            builds the collector of the frames left (:func:`~formation.training.collectors.
+            make_collector` with its options bound); None: one in-process ``Collector`` on
+            ``env``.
 
     Returns:
         The timing: training seconds, frames/s, gradient updates/s and their count in this
@@ -177,15 +183,21 @@ def train(
         _next(state.frames, every.snapshot_interval_frames) if every.average_fraction > 0 else None
     )
     next_ckpt = _next(state.frames, every.checkpoint_interval_frames)
-    collector = Collector(
-        env,
-        explore,
-        frames_per_batch=every.frames_per_batch,
-        total_frames=every.total_frames - state.frames,
-        init_random_frames=max(0, every.init_random_frames - state.frames),
-        device=device,
-        auto_register_policy_transforms=False,
-    )
+    remaining = {
+        "total_frames": every.total_frames - state.frames,
+        "init_random_frames": max(0, every.init_random_frames - state.frames),
+    }
+    if make_collector is None:
+        collector = Collector(
+            env,
+            explore,
+            frames_per_batch=every.frames_per_batch,
+            device=device,
+            auto_register_policy_transforms=False,
+            **remaining,
+        )
+    else:
+        collector = make_collector(iteration=state.iteration, **remaining)
     start = time.perf_counter() - state.train_time_s
     t_updates, n_updates = 0.0, 0  # this process's gradient steps
     t_validation = 0.0  # the last validation's seconds
@@ -201,7 +213,7 @@ def train(
             row.update(learners[g].update(batch, learn=learn))
             n_updates += learners[g].updates_per_batch if learn else 0
         t_updates += time.perf_counter() - t0
-        collector.update_policy_weights_()
+        update_weights(collector, explore)
         if learn:  # an iteration with gradient steps
             budget.iteration(time.perf_counter() - mark)
         state.train_time_s = time.perf_counter() - start

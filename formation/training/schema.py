@@ -17,9 +17,17 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from formation.config import EnvConfig
 from formation.control.shield import check_shield_options
 from formation.models import GROUPS
+from formation.training.collectors import CollectorOptions, RayOptions
 from formation.tree import as_formation
 
-__all__ = ["RecipeConfig", "register_schema", "check_config", "env_config", "shield_config"]
+__all__ = [
+    "RecipeConfig",
+    "register_schema",
+    "check_config",
+    "env_config",
+    "shield_config",
+    "collector_options",
+]
 
 
 @dataclass
@@ -42,10 +50,22 @@ class EnvSection:
 
 
 @dataclass
+class RaySection:
+    address: str | None = MISSING
+    num_cpus: float = MISSING
+    num_gpus: float = MISSING
+    memory_mb: int = MISSING
+
+
+@dataclass
 class CollectorSection:
     frames_per_batch: int = MISSING
     total_frames: int = MISSING
     init_random_frames: int = MISSING
+    workers: int = MISSING
+    sync: bool = MISSING
+    backend: str = MISSING
+    ray: RaySection = field(default_factory=RaySection)
 
 
 @dataclass
@@ -166,6 +186,18 @@ def env_config(cfg: DictConfig) -> EnvConfig:
     return EnvConfig.from_dict(OmegaConf.to_container(cfg.env.config, resolve=True))
 
 
+def collector_options(cfg: DictConfig) -> CollectorOptions:
+    """The ``collector`` section's choice of collector
+    (:class:`~formation.training.collectors.CollectorOptions`)."""
+    c = cfg.collector
+    return CollectorOptions(
+        workers=c.workers,
+        sync=c.sync,
+        backend=c.backend,
+        ray=RayOptions(**OmegaConf.to_container(c.ray, resolve=True)),
+    )
+
+
 def shield_config(cfg: DictConfig) -> dict | None:
     """The checked :class:`~formation.control.shield.SafetyShield` options of the ``shield``
     section (``ValueError`` names a bad one), or ``None`` when ``shield.report_rows`` is
@@ -188,6 +220,7 @@ def check_config(cfg: DictConfig) -> None:
         "network.activation": (cfg.network.activation, ("tanh", "relu", "elu")),
         "logger.backend": (cfg.logger.backend, ("csv", "wandb", "none")),
         "logger.wandb_mode": (cfg.logger.wandb_mode, ("offline", "online", "disabled")),
+        "collector.backend": (cfg.collector.backend, ("local", "ray")),
     }
     for key, (value, allowed) in choices.items():
         if value not in allowed:
@@ -200,10 +233,12 @@ def check_config(cfg: DictConfig) -> None:
         "buffer.batch_size": cfg.buffer.batch_size,
         "optim.updates_per_batch": cfg.optim.updates_per_batch,
         "eval.snapshot_interval_frames": cfg.eval.snapshot_interval_frames,
+        "collector.workers": cfg.collector.workers,
     }
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{key} must be > 0, got {value}")
+    _check_collector(cfg)
     shield_config(cfg)
     if cfg.train.time_budget_s < 0:
         raise ValueError(
@@ -233,3 +268,21 @@ def check_config(cfg: DictConfig) -> None:
                 f"eval.selection_formations: {name!r} is the training formation or one of "
                 "eval.formations; model selection must use other formations"
             )
+
+
+def _check_collector(cfg: DictConfig) -> None:
+    """Each worker steps ``env.num_envs / workers`` formations; a sync iteration takes
+    ``frames_per_batch / workers`` frames of each."""
+    c, workers = cfg.collector, cfg.collector.workers
+    if cfg.env.num_envs % workers:
+        raise ValueError(
+            f"env.num_envs ({cfg.env.num_envs}) must be a multiple of collector.workers "
+            f"({workers}): each worker steps env.num_envs / collector.workers formations"
+        )
+    if c.sync and c.frames_per_batch % workers:
+        raise ValueError(
+            f"collector.frames_per_batch ({c.frames_per_batch}) must be a multiple of "
+            f"collector.workers ({workers}) with collector.sync=true"
+        )
+    if c.ray.num_cpus < 0 or c.ray.num_gpus < 0 or c.ray.memory_mb < 0:
+        raise ValueError("collector.ray.num_cpus, num_gpus and memory_mb must be >= 0")
