@@ -209,7 +209,7 @@ def train_loop(cfg: DictConfig, out: Path, env, explore, learners, state, budget
         schedule,
         budget,
         validation=validation,
-        save=lambda name: save(out / name),
+        save=lambda name, collector: save(out / name, collector),
         device=cfg.device,
         logger=make_logger(cfg, out),
         progress=progress,
@@ -253,7 +253,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.checkpoint.resume:
         state = resume(cfg.checkpoint.resume, learners, env.base_env, cfg.eval.average_fraction)
 
-    def save(path: Path) -> Path:
+    def save(path: Path, collector=None) -> Path:
         return save_checkpoint(
             path,
             state,
@@ -261,6 +261,7 @@ def main(cfg: DictConfig) -> None:
             env.base_env,
             recipe_config=OmegaConf.to_container(cfg, resolve=True),
             network=OmegaConf.to_container(cfg.network),
+            collector=collector,
         )
 
     budget = RunBudget(cfg.train.time_budget_s, spent_s=state.train_time_s, started=started)

@@ -25,7 +25,7 @@ from formation.evaluation.harness import evaluate
 from formation.models import GROUPS
 from formation.sim.events import Event
 from formation.training.budget import RunBudget
-from formation.training.checkpointing import TrainState
+from formation.training.checkpointing import TrainState, continue_collection
 from formation.training.collectors import update_weights
 from formation.training.learner import GroupLearner
 
@@ -162,7 +162,8 @@ def train(
         budget: decides after each iteration whether another one fits.
         validation: ``validation(actors) -> result`` (:func:`validate` with its options
             bound).
-        save: ``save(file_name)`` writes a checkpoint of the current state in the run folder
+        save: ``save(file_name, collector)`` writes a checkpoint of the current state in the run
+            folder
             (``"best.pt"`` at a validation with the best score so far, ``"checkpoint.pt"``
             every ``checkpoint_interval_frames``).
         device: the collector's device.
@@ -198,6 +199,7 @@ def train(
         )
     else:
         collector = make_collector(iteration=state.iteration, **remaining)
+    continue_collection(collector, env, state)
     start = time.perf_counter() - state.train_time_s
     t_updates, n_updates = 0.0, 0  # this process's gradient steps
     t_validation = 0.0  # the last validation's seconds
@@ -231,7 +233,7 @@ def train(
             row["eval/success"] = result["success"]
             row["eval/settled_error"] = result["settled_error"]
             if result["score"] >= max(e["score"] for e in state.evals):
-                save("best.pt")
+                save("best.pt", collector)
         state.history.append(row)
         if logger is not None:
             for key, value in row.items():
@@ -246,7 +248,7 @@ def train(
             )
         if next_ckpt is not None and state.frames >= next_ckpt:
             next_ckpt += every.checkpoint_interval_frames
-            save("checkpoint.pt")
+            save("checkpoint.pt", collector)
         validates_next = next_eval is not None and (
             state.frames + every.frames_per_batch >= next_eval
         )
