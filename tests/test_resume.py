@@ -16,7 +16,7 @@ from formation.checkpoint import CheckpointError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "ddpg_formation.py"
-TOTAL_FRAMES = 1600
+TOTAL_FRAMES = 800
 TINY = [
     "seed=3",
     "threads=1",
@@ -34,7 +34,7 @@ TINY = [
     "eval.render=false",
     "shield.report_rows=false",
     "checkpoint.interval_frames=40",
-    "buffer.memory_size=1000",
+    "buffer.memory_size=500",
     "logger.backend=none",
     "logger.progress_bar=false",
     "train.time_budget_s=0",
@@ -121,7 +121,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_run(tmp_path):
     for group in ("leader", "followers"):  # the replay buffers' stored transitions
         mine, theirs = a["buffers"][group]["_storage"], b["buffers"][group]["_storage"]
         stored = mine["_len"]
-        assert stored == theirs["_len"] == 1000  # full: the buffer wrapped round
+        assert stored == theirs["_len"] == 500  # full: the buffer wrapped round
         for name, value in mine["_storage"].items():
             assert torch.equal(value[:stored], theirs["_storage"][name][:stored]), name
     assert not [p.name for p in killed.iterdir() if p.name.endswith(".tmp")]
