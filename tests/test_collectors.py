@@ -5,13 +5,13 @@ collector here costs seconds before its first batch; the longer runs are marked 
 
 import importlib.util
 import json
-import os
 import pickle
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from recipe_runs import SHORT, config, recipe, untimed
+from recipe_runs import run_here as recipe_run_here
 
 from formation.models import GROUPS
 from formation.training.collectors import (
@@ -26,60 +26,10 @@ from formation.training.learner import annealing_steps
 from formation.training.schema import collector_options
 from formation.training.teacher import TEACHER_KEY
 
-ROOT = Path(__file__).resolve().parents[1]
-RECIPE = ROOT / "recipes" / "ddpg_formation.py"
-
-# test_recipe.py's tiny run: 4 formations, 40 frames per iteration, 2 updates per group
-SHORT = [
-    "env.num_envs=4",
-    "+env.config.world.max_steps=25",
-    "collector.frames_per_batch=40",
-    "collector.init_random_frames=40",
-    "collector.total_frames=120",
-    "buffer.batch_size=32",
-    "optim.updates_per_batch=2",
-    "network.num_cells=16",
-    "eval.interval_frames=0",
-    "eval.num_layouts=2",
-    "eval.formations=[]",
-    "eval.render=false",
-    "eval.snapshot_interval_frames=40",
-    "checkpoint.interval_frames=0",
-    "logger.backend=none",
-    "logger.progress_bar=false",
-    "threads=1",
-]
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("ddpg_formation_recipe_collectors", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-recipe = _recipe()
-
-
-def config(*overrides: str):
-    with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
-        return compose("ddpg_formation", overrides=list(overrides))
-
 
 def run_here(out: Path, *overrides: str) -> dict:
-    """The recipe's ``main`` in this process; returns the run's checkpoint."""
-    threads, cwd = torch.get_num_threads(), os.getcwd()
-    os.chdir(ROOT)
-    try:
-        recipe.main(config(*SHORT, *overrides, f"output_dir={out}"))
-    finally:
-        os.chdir(cwd)
-        torch.set_num_threads(threads)
-    return torch.load(out / "checkpoint.pt", weights_only=True)
-
-
-def untimed(history: list[dict]) -> list[dict]:
-    return [{k: v for k, v in row.items() if k != "time_s"} for row in history]
+    """A short run of the recipe in this process; returns its checkpoint."""
+    return recipe_run_here(out, *SHORT, *overrides)
 
 
 # ----------------------------------------------------------------------------- no process

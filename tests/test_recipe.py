@@ -2,50 +2,18 @@
 validate, checkpoint, report, resume, the evaluation CLI), and in this process for the rest
 (Hydra's ``main(cfg)`` on a composed config), each run shared by the tests that read it."""
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from recipe_runs import RECIPE, ROOT, SHORT, TINY, config, recipe, run_here, untimed
 
 from formation.config import EnvConfig
 from formation.training.teacher import TEACHER_KEY
-
-ROOT = Path(__file__).resolve().parents[1]
-RECIPE = ROOT / "recipes" / "ddpg_formation.py"
-
-TINY = [
-    "env.num_envs=4",
-    "+env.config.world.max_steps=25",
-    "collector.frames_per_batch=40",
-    "collector.init_random_frames=40",
-    "buffer.batch_size=32",
-    "optim.updates_per_batch=2",
-    "network.num_cells=16",
-    "eval.num_layouts=2",
-    "eval.num_layouts_during_training=2",
-    "eval.formations=[paper-3]",
-    "eval.snapshot_interval_frames=40",
-    "logger.progress_bar=false",
-    "threads=1",
-]
-
-# a run that trains a few updates and writes a checkpoint, nothing else
-SHORT = [
-    *TINY,
-    "collector.total_frames=120",
-    "eval.interval_frames=0",
-    "eval.formations=[]",
-    "eval.render=false",
-    "checkpoint.interval_frames=0",
-    "logger.backend=none",
-]
 
 
 def run(*overrides: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -62,39 +30,6 @@ def run(*overrides: str, check: bool = True, timeout: float = 300) -> subprocess
     if check and proc.returncode != 0:
         raise AssertionError(f"recipe failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return proc
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("ddpg_formation_recipe", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-recipe = _recipe()
-
-
-def config(*overrides: str):
-    """The recipe's config with ``overrides``, as Hydra composes it for the command line."""
-    with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
-        return compose("ddpg_formation", overrides=list(overrides))
-
-
-def run_here(out: Path, *overrides: str) -> dict:
-    """The recipe's ``main`` in this process (in the repository root, torch's thread count
-    restored after); returns the run's checkpoint."""
-    threads, cwd = torch.get_num_threads(), os.getcwd()
-    os.chdir(ROOT)
-    try:
-        recipe.main(config(*overrides, f"output_dir={out}"))
-    finally:
-        os.chdir(cwd)
-        torch.set_num_threads(threads)
-    return torch.load(out / "checkpoint.pt", weights_only=True)
-
-
-def untimed(history: list[dict]) -> list[dict]:
-    return [{k: v for k, v in row.items() if k != "time_s"} for row in history]
 
 
 def losses(history: list[dict]) -> list[dict]:
