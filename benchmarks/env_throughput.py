@@ -45,7 +45,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from formation import Formation, FormationEnv  # noqa: E402
-from formation.sim.collisions import VehiclePairs, collision_codes  # noqa: E402
+from formation.sim.collisions import collision_codes  # noqa: E402
 from formation.sim.neighbours import GRID_MIN_VEHICLES, forced_search, use_grid  # noqa: E402
 from formation.sim.sensing import neighbour_features, pairwise_offsets  # noqa: E402
 
@@ -212,14 +212,14 @@ def _crossover_row(env: FormationEnv, old: torch.Tensor, n: int, rounds: int) ->
     """:func:`search_crossover` for the first ``n`` vehicles of ``env``'s state."""
     b = env.num_envs
     old_pos, pos = old[:, :n].contiguous(), env.position[:, :n].contiguous()
-    heading, pairs = env.heading[:, :n].contiguous(), VehiclePairs(n, "cpu")
+    heading = env.heading[:, :n].contiguous()
     discs, surface = env.obstacles, torch.full((b, n), 1e9)
     cfg, r, half = env.config, env.config.vehicles.vehicle_radius, env.config.world.map_half_size
 
     def check(path: str) -> None:
         with forced_search(path):
             pairwise = pairwise_offsets(pos) if path == "pairwise" else None
-            collision_codes(old_pos, pos, discs, surface, pairwise, pairs, r, half)
+            collision_codes(old_pos, pos, discs, surface, pairwise, r, half)
             neighbour_features(pos, heading, cfg, pairwise)
 
     times = {"pairwise": [], "grid": []}

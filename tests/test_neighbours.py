@@ -7,7 +7,7 @@ import torch
 
 from formation import Formation, FormationEnv
 from formation.config import EnvConfig
-from formation.sim.collisions import VehiclePairs, collision_codes
+from formation.sim.collisions import collision_codes
 from formation.sim.events import Event
 from formation.sim.neighbours import (
     GRID_MIN_VEHICLES,
@@ -27,15 +27,10 @@ def both_paths(old_pos, pos, heading, config=None, codes=True):
     config = config or EnvConfig()
     b, n = pos.shape[:2]
     discs, surface = torch.zeros(b, 0, 3), torch.full((b, n), 1e9)
-    pairs = VehiclePairs(n, "cpu")
     out = []
     for path in ("pairwise", "grid"):
         with forced_search(path):
-            code = (
-                collision_codes(old_pos, pos, discs, surface, None, pairs, R, 1e6)
-                if codes
-                else None
-            )
+            code = collision_codes(old_pos, pos, discs, surface, None, R, 1e6) if codes else None
             out.append((code, neighbour_features(pos, heading, config)))
     return out
 

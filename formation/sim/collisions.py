@@ -10,52 +10,47 @@ the vehicles near each other (:mod:`formation.sim.neighbours`), with the same ev
 
 from __future__ import annotations
 
+import functools
+from typing import NamedTuple
+
 import torch
 
 from formation.sim.events import Event
 from formation.sim.geometry import closest_approach_distance_sq, segment_point_distance_sq
 from formation.sim.neighbours import use_grid, vehicle_hits
-from formation.sim.sensing import pairwise_offsets
+from formation.sim.sensing import obstacle_offsets, pairwise_offsets
 
-__all__ = ["VehiclePairs", "disc_contact", "touches_discs", "collision_codes", "episode_events"]
+__all__ = [
+    "VehiclePairs",
+    "vehicle_pairs",
+    "disc_contact",
+    "touches_discs",
+    "collision_codes",
+    "episode_events",
+]
 
 
-class VehiclePairs:
-    """The vehicle pairs ``i < j`` of an ``n``-vehicle formation and which vehicles each
-    involves: ``i``, ``j``, ``flat`` (``i * n + j``) ``(P,)`` and ``members`` ``(P, n)`` (1 where
-    the pair holds the vehicle). Built at first use: formations that use the grid
-    (:func:`~formation.sim.neighbours.use_grid`) never need them."""
+class VehiclePairs(NamedTuple):
+    """The vehicle pairs ``i < j`` of an ``n``-vehicle formation: ``i``, ``j``, ``flat``
+    (``i * n + j``) ``(P,)`` and ``members`` ``(P, n)`` (1 where the pair holds the vehicle)."""
 
-    def __init__(self, n: int, device: torch.device | str) -> None:
-        self.n, self.device = n, device
-        self._built: tuple[torch.Tensor, ...] | None = None
+    i: torch.Tensor
+    j: torch.Tensor
+    flat: torch.Tensor
+    members: torch.Tensor
 
-    def _build(self) -> tuple[torch.Tensor, ...]:
-        if self._built is None:
-            n, device = self.n, self.device
-            i, j = torch.triu_indices(n, n, 1, device=device)
-            members = torch.zeros(i.numel(), n, device=device)
-            pairs = torch.arange(i.numel(), device=device)
-            members[pairs, i] = 1.0
-            members[pairs, j] = 1.0
-            self._built = (i, j, i * n + j, members)
-        return self._built
 
-    @property
-    def i(self) -> torch.Tensor:
-        return self._build()[0]
-
-    @property
-    def j(self) -> torch.Tensor:
-        return self._build()[1]
-
-    @property
-    def flat(self) -> torch.Tensor:
-        return self._build()[2]
-
-    @property
-    def members(self) -> torch.Tensor:
-        return self._build()[3]
+@functools.lru_cache(maxsize=16)
+def vehicle_pairs(n: int, device: torch.device) -> VehiclePairs:
+    """The :class:`VehiclePairs` of ``n`` vehicles on ``device``, built once per size; only
+    the all-pairs path needs them (formations that use the grid,
+    :func:`~formation.sim.neighbours.use_grid`, never build them)."""
+    i, j = torch.triu_indices(n, n, 1, device=device)
+    members = torch.zeros(i.numel(), n, device=device)
+    pairs = torch.arange(i.numel(), device=device)
+    members[pairs, i] = 1.0
+    members[pairs, j] = 1.0
+    return VehiclePairs(i, j, i * n + j, members)
 
 
 def disc_contact(
@@ -86,9 +81,7 @@ def touches_discs(
 ) -> torch.Tensor:
     """``(B, n)`` bool: which vehicles touch one of ``discs`` ``(B, m, 3)`` at the next state
     ``pos`` or along the route from ``old_pos`` (``(B, n, 2)`` each, m)."""
-    x = discs[:, None, :, 0] - pos[:, :, 0, None]
-    y = discs[:, None, :, 1] - pos[:, :, 1, None]
-    surface = (torch.addcmul(x * x, y, y).sqrt_() - discs[:, None, :, 2]).amin(-1)
+    surface = (obstacle_offsets(pos, discs).distance - discs[:, None, :, 2]).amin(-1)
     at_next, along = disc_contact(old_pos, pos, discs, surface, vehicle_radius)
     return at_next | along
 
@@ -99,7 +92,6 @@ def collision_codes(
     discs: torch.Tensor,
     surface: torch.Tensor,
     pairwise: tuple[torch.Tensor, torch.Tensor] | None,
-    pairs: VehiclePairs,
     vehicle_radius: float,
     map_half_size: float,
 ) -> torch.Tensor:
@@ -114,7 +106,6 @@ def collision_codes(
         pairwise: :func:`~formation.sim.sensing.pairwise_offsets` of ``pos`` (None: computed
             here if needed; formations that use the grid,
             :func:`~formation.sim.neighbours.vehicle_hits`, do without).
-        pairs: the formation's :class:`VehiclePairs`.
         vehicle_radius, map_half_size: m.
     """
     r = vehicle_radius
@@ -122,6 +113,7 @@ def collision_codes(
     hit_vehicle = vehicle_hits(old_pos, pos, r) if use_grid(pos.shape[-2]) else None
     if hit_vehicle is None:  # every pair
         px, py = pairwise if pairwise is not None else pairwise_offsets(pos)
+        pairs = vehicle_pairs(pos.shape[-2], pos.device)
         i, j, flat = pairs.i, pairs.j, pairs.flat
         x0, y0 = old_pos[..., 0], old_pos[..., 1]
         gap_sq = closest_approach_distance_sq(  # (B, pairs)

@@ -19,7 +19,7 @@ from torchrl.envs import EnvBase
 
 from formation.config import EnvConfig
 from formation.sim.actions import check_actions
-from formation.sim.collisions import VehiclePairs, collision_codes, episode_events, touches_discs
+from formation.sim.collisions import collision_codes, episode_events, touches_discs
 from formation.sim.dynamics import leader_turn_range, unicycle_step
 from formation.sim.events import Event
 from formation.sim.features import observations
@@ -163,7 +163,6 @@ class FormationEnv(EnvBase):
         self._half_width = self.half_width.expand(b)
         self._radius = self.radius.expand(b)
         self._starts = self.starts.expand(b, -1, -1)
-        self._pairs = VehiclePairs(n, dev)
         v = cfg.vehicles
         self.max_turn_rate = torch.full((n,), v.follower_max_turn_rate, device=dev)
         self.max_turn_rate[0] = v.leader_max_turn_rate
@@ -305,8 +304,9 @@ class FormationEnv(EnvBase):
         senses = self._sense(self.position, self.heading, self.obstacles, with_pairwise=True)
         vehicle_event, root_event, reached, penalised = self._collide(old_pos, senses)
         slots = self.formation_slots()
-        terms = self._rewards(old_pos, slots, reached, penalised, senses, turn_changes)
-        return self._observe(vehicle_event, root_event, terms, slots, senses)
+        slot_error = planar_norm(slots - self.position[:, 1:])  # (B, N), m
+        terms = self._rewards(old_pos, slot_error, reached, penalised, senses, turn_changes)
+        return self._observe(vehicle_event, root_event, terms, (slots, slot_error), senses)
 
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """The turn rates ``(B, n)`` (rad/s) and accelerations ``(B, n)`` (m/s^2) of the
@@ -374,7 +374,6 @@ class FormationEnv(EnvBase):
             discs,
             surface,
             senses.pairwise,
-            self._pairs,
             cfg.vehicles.vehicle_radius,
             cfg.world.map_half_size,
         )
@@ -392,7 +391,7 @@ class FormationEnv(EnvBase):
             penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
         return vehicle_event, root_event, reached, penalised
 
-    def _rewards(self, old_pos, slots, reached, penalised, senses: Senses, turn_changes):
+    def _rewards(self, old_pos, slot_error, reached, penalised, senses: Senses, turn_changes):
         """Every reward term of both groups, ``(B, n_group, 1)`` each."""
         return reward_terms(
             RewardInputs(
@@ -404,7 +403,7 @@ class FormationEnv(EnvBase):
                 leader_surface=senses.nearest_surface[:, 0],
                 half_width=self._half_width,
                 leader_turn_change=turn_changes[0],
-                slot_error=planar_norm(slots - self.position[:, 1:]),
+                slot_error=slot_error,
                 slot_distance=self._slot_distance,
                 heading_error=self.heading.index_select(1, self.parent_index) - self.heading[:, 1:],
                 followers_collided=penalised[:, 1:],
@@ -459,11 +458,12 @@ class FormationEnv(EnvBase):
         vehicle_event: torch.Tensor,
         root_event: torch.Tensor,
         terms: dict[str, dict[str, torch.Tensor]] | None,
-        slots: torch.Tensor | None = None,
+        slots: tuple[torch.Tensor, torch.Tensor] | None = None,
         senses: Senses | None = None,
         envs: torch.Tensor | None = None,
     ) -> TensorDictBase:
-        """The TensorDict of the current state; of the envs ``envs`` (indices) only if given."""
+        """The TensorDict of the current state (``slots``: the followers' slots and their
+        errors, when the step has them); of the envs ``envs`` (indices) only if given."""
         cfg = self.config
         pos, heading, speed = self.position, self.heading, self.speed
         turn_rate, obstacles, step_count = self.turn_rate, self.obstacles, self.step_count
@@ -475,12 +475,13 @@ class FormationEnv(EnvBase):
             distance, half_width, turn_range = distance[envs], half_width[envs], turn_range[envs]
         if slots is None or senses is None:
             senses = self._sense(pos, heading, obstacles)
-            slots = self.formation_slots(pos, heading, envs)
+            slot = self.formation_slots(pos, heading, envs)
+            slots = (slot, planar_norm(slot - pos[:, 1:]))
         leader_obs, follower_obs = observations(
             cfg,
             (pos, heading, speed, turn_rate),
             senses,
-            slots,
+            slots[0],
             self.parent_index,
             self.max_turn_rate,
             self.target,

@@ -38,9 +38,9 @@ STATE_TENSORS = (
     "_half_width",
     "_radius",
     "_starts",
-    "_turn_range",
 )
-"""The env's tensors that change from episode to episode or step to step."""
+"""The env's tensors that change from episode to episode or step to step (the turn ranges
+follow from ``_radius``)."""
 
 
 def episode_state(env) -> dict[str, torch.Tensor]:
@@ -70,6 +70,7 @@ def load_episode_state(env, state: Mapping[str, torch.Tensor]) -> None:
             )
     for name in STATE_TENSORS:
         setattr(env, name, state[name].to(device=env.device, dtype=getattr(env, name).dtype))
+    env._set_turn_range()
     env.generator.set_state(state["generator"])
 
 

@@ -6,7 +6,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from formation.sim.events import Event
-from formation.sim.geometry import planar_norm
 from formation.sim.rewards import FOLLOWER_TERMS, LEADER_TERMS
 
 __all__ = ["pack"]
@@ -21,7 +20,8 @@ def pack(vehicle_event, root_event, terms, observations, slots, state) -> Tensor
         terms: ``{group: {name: (b, n_group, 1)}}`` reward terms, or None at a reset (zeros,
             and no ``reward``).
         observations: ``(leader (b, 1, obs), followers (b, N, obs))``.
-        slots: ``(b, N, 2)`` the followers' slots, world frame, m.
+        slots: ``(b, N, 2)`` the followers' slots, world frame, m, and ``(b, N)`` their
+            distances from the followers, m.
         state: ``(position (b, n, 2) m, heading (b, n) rad, speed (b, n) m/s, step_count
             (b,))``.
     """
@@ -37,7 +37,7 @@ def pack(vehicle_event, root_event, terms, observations, slots, state) -> Tensor
     is_step = terms is not None
     if terms is None:
         zeros_l = torch.zeros(b, 1, 1, device=pos.device)
-        zeros_f = torch.zeros(b, slots.shape[1], 1, device=pos.device)
+        zeros_f = torch.zeros(b, slots[0].shape[1], 1, device=pos.device)
         terms = {
             "leader": {k: zeros_l for k in LEADER_TERMS},
             "followers": {k: zeros_f for k in FOLLOWER_TERMS},
@@ -56,8 +56,8 @@ def pack(vehicle_event, root_event, terms, observations, slots, state) -> Tensor
             "truncated": truncated[:, rows],
         }
         if group == "followers":
-            entries["slot"] = slots
-            entries["slot_error"] = planar_norm(slots - pos[:, 1:]).unsqueeze(-1)
+            entries["slot"] = slots[0]
+            entries["slot_error"] = slots[1].unsqueeze(-1)
         if is_step:
             entries["reward"] = sum(terms[group].values())
         shape = torch.Size([b, obs.shape[1]])
