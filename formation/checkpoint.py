@@ -20,7 +20,13 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["CHECKPOINT_FORMAT", "CheckpointError", "save_atomic", "load_checkpoint"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CheckpointError",
+    "save_atomic",
+    "load_checkpoint",
+    "check_complete",
+]
 
 CHECKPOINT_FORMAT = "formation-ddpg/2"
 """Written into every recipe checkpoint (key ``"format"``). Version 2: the observation blocks
@@ -125,7 +131,13 @@ def load_checkpoint(path: str | Path) -> dict:
             f"checkpoint {path}: format {fmt!r} is not a checkpoint of formation (this "
             f"version reads {CHECKPOINT_FORMAT!r})"
         )
+    check_complete(ckpt, f"checkpoint {path}")
+    return dict(ckpt)
+
+
+def check_complete(ckpt: Mapping, source: str = "the checkpoint") -> None:
+    """Raises :class:`CheckpointError` where ``ckpt`` lacks what a policy is rebuilt from
+    (``"actors"``, ``"network"``); ``source`` names it in the message."""
     missing = [key for key in _REQUIRED if key not in ckpt]
     if missing:
-        raise CheckpointError(f"checkpoint {path}: incomplete, no {', '.join(map(repr, missing))}")
-    return dict(ckpt)
+        raise CheckpointError(f"{source}: incomplete, no {', '.join(map(repr, missing))}")

@@ -20,7 +20,12 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MultiAgentMLP, TanhModule, ValueOperator
 
-from formation.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
+from formation.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CheckpointError,
+    check_complete,
+    load_checkpoint,
+)
 from formation.config import EnvConfig
 from formation.sim.env import FormationEnv
 from formation.sim.features import LAYOUT_OPTIONS, layout_record
@@ -191,9 +196,7 @@ def _source(path_or_checkpoint) -> str:
 
 def _as_checkpoint(path_or_checkpoint: str | Path | Mapping) -> Mapping:
     if isinstance(path_or_checkpoint, Mapping):
-        missing = [k for k in ("actors", "network") if k not in path_or_checkpoint]
-        if missing:
-            raise CheckpointError(f"the checkpoint has no {', '.join(map(repr, missing))}")
+        check_complete(path_or_checkpoint)
         return path_or_checkpoint
     return load_checkpoint(path_or_checkpoint)
 

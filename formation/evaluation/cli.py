@@ -227,22 +227,26 @@ def _render(spec, formations, config: EnvConfig, shield: dict | None, args) -> N
         print(f"wrote {stem}.png and {stem}.gif ({Event(episode['event']).name.lower()})")
 
 
+def _evaluation_options(args, config: EnvConfig, shield: dict | None) -> dict:
+    """The options of :func:`~formation.evaluation.harness.evaluate` the flags set, for a
+    formation and for every entry of a suite alike."""
+    return {
+        "config": config,
+        "num_layouts": args.num_layouts,
+        "bank_offset": args.bank_offset,
+        "device": args.device,
+        "settle_time": args.settle_time,
+        "return_episodes": args.episodes,
+        "leader_policy": args.leader_policy,
+        "shield": shield,
+    }
+
+
 def _run_suite(spec, config: EnvConfig, shield: dict | None, args) -> int:
     """``--suite``: the table of every entry, and on stderr the formations refused (status 1
     when there are any)."""
     try:
-        rows = run_suite(
-            spec,
-            args.suite,
-            config=config,
-            num_layouts=args.num_layouts,
-            bank_offset=args.bank_offset,
-            device=args.device,
-            settle_time=args.settle_time,
-            return_episodes=args.episodes,
-            leader_policy=args.leader_policy,
-            shield=shield,
-        )
+        rows = run_suite(spec, args.suite, **_evaluation_options(args, config, shield))
     except (ValueError, RuntimeError, KeyError) as err:
         print(f"error: evaluating {spec} on suite {args.suite}: {err}", file=sys.stderr)
         return 1
@@ -275,22 +279,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_suite(spec, _env_config(args, parser, spec), shield, args)
     formations = _formations(args, parser)
     config = _env_config(args, parser, spec)
-    results = []
+    results, options = [], _evaluation_options(args, config, shield)
     for name, tree in formations:
         try:
-            result = evaluate(
-                spec,
-                tree,
-                config=config,
-                num_layouts=args.num_layouts,
-                bank_offset=args.bank_offset,
-                device=args.device,
-                settle_time=args.settle_time,
-                return_episodes=args.episodes,
-                formation_name=name,
-                leader_policy=args.leader_policy,
-                shield=shield,
-            )
+            result = evaluate(spec, tree, formation_name=name, **options)
         except (ValueError, RuntimeError, KeyError) as err:
             print(f"error: evaluating {spec} on {name}: {err}", file=sys.stderr)
             return 1

@@ -79,8 +79,7 @@ class TrainState:
         """Snapshots the current actor weights, drops those before the averaging window
         (:func:`formation.models.averaging_window_start`) and averages the rest."""
         weights = {
-            g: {k: v.detach().clone() for k, v in learners[g].actor.state_dict().items()}
-            for g in GROUPS
+            g: {k: v.clone() for k, v in learners[g].actor.state_dict().items()} for g in GROUPS
         }
         oldest = averaging_window_start(self.frames, total_frames, average_fraction)
         self.snapshots = [
@@ -116,6 +115,7 @@ def save_checkpoint(
     Returns:
         ``path``.
     """
+    states = {g: learners[g].state_dict() for g in GROUPS}  # what resume() loads back
     continuation = None
     if isinstance(collector, Collector):
         continuation = {
@@ -134,11 +134,14 @@ def save_checkpoint(
             "network": dict(network),
             "actors": state.deployed(learners),
             "snapshots": state.snapshots,
-            "losses": {g: learners[g].loss.state_dict() for g in GROUPS},
-            "optimizers": {
-                g: {k: o.state_dict() for k, o in learners[g].optimizers.items()} for g in GROUPS
+            **{
+                entry: {g: states[g][part] for g in GROUPS}
+                for entry, part in (
+                    ("losses", "loss"),
+                    ("optimizers", "optimizers"),
+                    ("sigma", "sigma"),
+                )
             },
-            "sigma": {g: learners[g].noise.sigma.detach().clone() for g in GROUPS},
             "counters": {
                 "frames": state.frames,
                 "iteration": state.iteration,

@@ -197,11 +197,12 @@ class GroupLearner:
         row = {}
         for _ in range(self.updates_per_batch):
             values = self.gradient_step(self.buffer.sample())
-            row[f"loss/{group}/actor"] = float(values["loss_actor"].detach())
-            row[f"loss/{group}/preactivation"] = float(values["loss_preactivation"])
-            if "loss_teacher" in values:
-                row[f"loss/{group}/teacher"] = float(values["loss_teacher"])
-        row[f"loss/{group}/value"] = float(values["loss_value"].detach())
+        # the last step's losses, read once (each read is a host sync on a GPU)
+        row[f"loss/{group}/actor"] = float(values["loss_actor"])
+        row[f"loss/{group}/preactivation"] = float(values["loss_preactivation"])
+        if "loss_teacher" in values:
+            row[f"loss/{group}/teacher"] = float(values["loss_teacher"])
+        row[f"loss/{group}/value"] = float(values["loss_value"])
         self.noise.step(1)
         row[f"train/{group}/sigma"] = float(self.noise.sigma)
         return row

@@ -124,13 +124,14 @@ def episode_scalars(batch: TensorDictBase) -> dict[str, float]:
     per step, and, when episodes ended, their mean return, success rate and count."""
     nxt = batch["next"]
     done = nxt["done"].squeeze(-1)
+    any_done = bool(done.any())
     row = {}
     for g in GROUPS:
         for term, value in nxt[g, "reward_terms"].items():
             row[f"train/{g}/{term}"] = float(value.mean())
-        if done.any():
+        if any_done:
             row[f"train/{g}/return"] = float(nxt[g, "episode_reward"][done].mean())
-    if done.any():
+    if any_done:
         row["train/success"] = float((nxt["event"].squeeze(-1)[done] == Event.GOAL).float().mean())
         row["train/episodes"] = int(done.sum())
     return row
