@@ -16,7 +16,7 @@ import os
 import pytest
 import torch
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from formation import EnvConfig, FormationEnv
@@ -55,15 +55,6 @@ def trees(draw, max_followers: int = 6) -> dict:
     return {"followers": followers, "min_separation": 0.0}
 
 
-def _build(doc: dict) -> Formation | None:
-    """The formation, or None where the document is valid but not simulable (named error)."""
-    try:
-        return Formation.from_dict(doc)
-    except FormationError as err:
-        assert "overlap" in str(err)  # the only refusal a valid tree may get
-        return None
-
-
 def seeded_rollout(env: FormationEnv, steps: int) -> list:
     """``steps`` steps with actions in [-1, 1] from a generator of the test's own."""
     gen = torch.Generator().manual_seed(0)
@@ -90,9 +81,7 @@ def assert_finite_and_bounded(env: FormationEnv, steps: list) -> None:
 @PROFILE
 @given(trees())
 def test_valid_trees_give_finite_bounded_rollouts_and_repeat_with_the_seed(doc):
-    tree = _build(doc)
-    if tree is None:
-        return
+    tree = Formation.from_dict(doc)  # min_separation 0: every generated tree is valid
     assert Formation.from_dict(tree.to_dict()) == tree
     runs = [seeded_rollout(FormationEnv(tree, num_envs=2, seed=3), 5) for _ in range(2)]
     assert_finite_and_bounded(FormationEnv(tree, num_envs=2, seed=3), runs[0])
@@ -138,9 +127,7 @@ def test_invalid_trees_raise_a_formation_error_naming_the_problem(doc, kind):
 @PROFILE
 @given(trees(), st.sampled_from([".yaml", ".json"]))
 def test_formation_documents_round_trip_through_files(tmp_path_factory, doc, suffix):
-    tree = _build(doc)
-    if tree is None:
-        return
+    tree = Formation.from_dict(doc)
     path = tmp_path_factory.mktemp("f") / f"tree{suffix}"
     dump = json.dumps if suffix == ".json" else yaml.safe_dump
     path.write_text(dump(tree.to_dict()))
@@ -208,12 +195,19 @@ def test_valid_configs_give_finite_bounded_observations(dt, steps, rng, k, sees,
 # ---------------------------------------------------------------- obstacle lists
 
 
+VALID_DISC = st.tuples(
+    st.floats(-240.0, 240.0), st.floats(-240.0, 240.0), st.floats(0.5, 30.0)
+).map(list)
+JUNK_DISC = st.lists(
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2)), max_size=4
+)
+
+
 @PROFILE
 @given(
-    st.lists(
-        st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2))),
-        min_size=1,
-        max_size=4,
+    st.one_of(
+        st.lists(VALID_DISC, min_size=1, max_size=4),  # half the cases: valid layouts
+        st.lists(st.one_of(VALID_DISC, JUNK_DISC), min_size=1, max_size=4),
     )
 )
 def test_obstacle_lists_are_valid_or_refused_with_a_named_problem(discs):
@@ -221,6 +215,7 @@ def test_obstacle_lists_are_valid_or_refused_with_a_named_problem(discs):
         len(d) == 3 and all(isinstance(v, float) and math.isfinite(v) for v in d) and d[2] > 0
         for d in discs
     )
+    event("valid layout" if valid else "refused layout")
     if valid:
         env = FormationEnv("paper-3", num_envs=1, obstacles=discs, seed=0)
         assert torch.isfinite(env.rollout(3)["next", "followers", "observation"]).all()
