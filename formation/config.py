@@ -1,7 +1,8 @@
 """Every parameter of the task, grouped, as plain frozen data (no torch code).
 
-``EnvConfig`` holds six groups: :class:`World`, :class:`Obstacles`, :class:`Vehicles`,
-:class:`Sensing`, :class:`Rewards` and :class:`Randomization` (training only). Their defaults
+``EnvConfig`` holds seven groups: :class:`World`, :class:`Obstacles`, :class:`Vehicles`,
+:class:`Sensing`, :class:`Rewards`, :class:`Randomization` (training only) and
+:class:`Disturbances` (failures, noise, delay; training and evaluation). Their defaults
 are the task of ``docs/task.md``; the recipe's YAML (``env.config``) and ``python -m
 formation.evaluate --env GROUP.KEY=VALUE`` set them by the same group and name. Units: m, s,
 rad.
@@ -20,39 +21,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from formation.config_fields import REMOVED_OPTIONS
+from formation.config_fields import check as _check
+from formation.config_fields import check_types as _check_types
+from formation.config_fields import finite_pair as _pair
+
 __all__ = ["EnvConfig", "World", "Obstacles", "Vehicles", "Sensing", "Rewards", "Randomization"]
-__all__ += ["GROUPS", "REMOVED_OPTIONS"]
-
-
-def _check_types(group: object) -> None:
-    """Raises ``TypeError`` naming the field whose value has the wrong type."""
-    name = type(group).__name__.lower()
-    for f in dataclasses.fields(group):
-        value = getattr(group, f.name)
-        if f.type == "float" and (isinstance(value, bool) or not isinstance(value, int | float)):
-            raise TypeError(f"EnvConfig.{name}.{f.name} must be a number, got {value!r}")
-        if f.type == "float" and not math.isfinite(value):
-            raise ValueError(f"EnvConfig.{name}.{f.name} must be finite, got {value!r}")
-        if f.type == "int" and (isinstance(value, bool) or not isinstance(value, int)):
-            raise TypeError(f"EnvConfig.{name}.{f.name} must be an integer, got {value!r}")
-        if f.type == "bool" and not isinstance(value, bool):
-            raise TypeError(f"EnvConfig.{name}.{f.name} must be true or false, got {value!r}")
-
-
-def _check(group: object, checks: list[tuple[bool, str]]) -> None:
-    for ok, message in checks:
-        if not ok:
-            raise ValueError(f"EnvConfig.{type(group).__name__.lower()}: {message}")
-
-
-def _pair(name: str, value: object) -> tuple[float, float]:
-    try:
-        pair = tuple(float(v) for v in value)  # type: ignore[union-attr]
-    except (TypeError, ValueError):
-        pair = ()
-    if len(pair) != 2 or not all(math.isfinite(v) for v in pair):
-        raise TypeError(f"EnvConfig.world.{name} must be a finite pair (x, y), got {value!r}")
-    return pair  # type: ignore[return-value]
+__all__ += ["Disturbances", "GROUPS", "REMOVED_OPTIONS"]
 
 
 @dataclass(frozen=True)
@@ -349,6 +324,49 @@ class Randomization:
         )
 
 
+@dataclass(frozen=True)
+class Disturbances:
+    """What goes wrong in an episode: vehicles that fail, noisy sensing, late actuation. All
+    off by default; unlike :class:`Randomization` they stay on in evaluation."""
+
+    failures: int = 0
+    """Followers that fail in every episode (distinct, drawn uniformly; the leader never
+    fails), each at a time drawn uniformly from [failure_earliest_time,
+    failure_latest_time]: it stops where it is and stays there, a vehicle the others must not
+    hit; its actions are ignored and its rewards are zero. Each of its followers re-parents to
+    its nearest surviving ancestor, at the slot it has relative to that ancestor in the
+    episode's formation."""
+    failure_earliest_time: float = 20.0
+    """s after the reset (the settling time of the evaluation's slot error)."""
+    failure_latest_time: float = 45.0
+    """s after the reset (the leader's straight run to the target takes about 58 s)."""
+    position_noise: float = 0.0
+    """Standard deviation of the Gaussian error on every position a vehicle's observation is
+    computed from (its own and the others'), drawn per vehicle and step, m; the physics, the
+    collisions, the rewards and the reported state stay exact."""
+    heading_noise: float = 0.0
+    """The same for headings, rad."""
+    actuation_delay: int = 0
+    """Steps between an action and its effect: the env applies the action of this many steps
+    before (zero turn and acceleration in the first steps of an episode)."""
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        _check(
+            self,
+            [
+                (self.failures >= 0, "failures must be >= 0"),
+                (
+                    0 <= self.failure_earliest_time <= self.failure_latest_time,
+                    "need 0 <= failure_earliest_time <= failure_latest_time",
+                ),
+                (self.position_noise >= 0, "position_noise must be >= 0"),
+                (self.heading_noise >= 0, "heading_noise must be >= 0"),
+                (self.actuation_delay >= 0, "actuation_delay must be >= 0"),
+            ],
+        )
+
+
 GROUPS: dict[str, type] = {
     "world": World,
     "obstacles": Obstacles,
@@ -356,6 +374,7 @@ GROUPS: dict[str, type] = {
     "sensing": Sensing,
     "rewards": Rewards,
     "randomization": Randomization,
+    "disturbances": Disturbances,
 }
 """The groups of :class:`EnvConfig`, by the name under which it holds them."""
 
@@ -364,30 +383,10 @@ _GROUP_OF: dict[str, str] = {
 }
 """Each field's group (field names are unique across groups)."""
 
-_OFF_FALSE = (
-    "leader_turn_range_clips leader_sees_radius follower_sees_slot_velocity "
-    "follower_slot_push_across follower_sees_walls leader_turn_change_per_range"
-)
-_OFF_ZERO = (
-    "leader_slot_accel follower_parent_turn_speed slot_error_wide_scale slot_velocity_swing_cap "
-    "follower_slot_clearance follower_near_field_scale leader_steering_weight leader_turn_weight "
-    "leader_formation_weight follower_clearance_weight"
-)
-REMOVED_OPTIONS: dict[str, Any] = {
-    **dict.fromkeys(_OFF_FALSE.split(), False),
-    **dict.fromkeys(_OFF_ZERO.split(), 0.0),
-    "extra_training_obstacles": 0,
-    "follower_only_on_paths": 0,
-    "follower_clearance_distance": 10.0,
-}
-"""Options of formation 0.1 that lost their experiments (``docs/experiments``), with the value
-that meant 'off'. A flat config of 0.1 (a checkpoint's) that leaves them off loads; one that
-sets any is refused with its name."""
-
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Parameters of :class:`formation.FormationEnv`, in six groups (``docs/task.md``).
+    """Parameters of :class:`formation.FormationEnv`, in seven groups (``docs/task.md``).
 
     Build one from its groups (``EnvConfig(world=World(max_steps=200))``), change a copy with
     :meth:`replace`, or read a nested mapping with :meth:`from_dict`. Unknown keys and wrong
@@ -400,6 +399,7 @@ class EnvConfig:
     sensing: Sensing = field(default_factory=Sensing)
     rewards: Rewards = field(default_factory=Rewards)
     randomization: Randomization = field(default_factory=Randomization)
+    disturbances: Disturbances = field(default_factory=Disturbances)
 
     def __post_init__(self) -> None:
         for name, cls in GROUPS.items():

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "formation"
 
 LAYERS = [
-    {"formation.tree", "formation.config"},
+    {"formation.tree", "formation.config", "formation.config_fields"},
     {"formation.sim"},
     {"formation.control"},
     {"formation.checkpoint", "formation.models"},
