@@ -1,10 +1,11 @@
-"""Checks of the actions a :class:`~formation.sim.env.FormationEnv` is stepped with."""
+"""The actions a :class:`~formation.sim.env.FormationEnv` is stepped with: their checks and
+the physical controls they give."""
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["check_actions"]
+__all__ = ["check_actions", "controls_of"]
 
 
 def check_actions(
@@ -31,3 +32,25 @@ def check_actions(
             )
         if a.numel() and not torch.isfinite(a.abs().amax()):  # amax propagates NaN
             raise ValueError(f"({name!r}, 'action') contains NaN or infinite values")
+
+
+def controls_of(
+    turn: torch.Tensor, accel: torch.Tensor, turn_range: torch.Tensor, max_accel: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The physical controls of actions.
+
+    Args:
+        turn: ``(B, n, *k)`` every vehicle's turn action (the leader first) and ``accel``
+            ``(B, N, *k)`` the followers' accelerations, each clamped to [-1, 1]; ``*k``: any
+            trailing dims, e.g. candidate actions.
+        turn_range: ``(B, n)`` each vehicle's largest turn rate in this episode, rad/s.
+        max_accel: the followers' largest acceleration, m/s^2.
+
+    Returns:
+        ``(omega, accel)``, ``(B, n, *k)`` each: turn rates (rad/s) and accelerations (m/s^2;
+        0 for the leader).
+    """
+    tail = (1,) * (turn.ndim - 2)
+    omega = turn.clamp(-1.0, 1.0) * turn_range.view(*turn_range.shape, *tail)
+    accel = torch.cat((torch.zeros_like(accel[:, :1]), accel.clamp(-1.0, 1.0)), dim=1)
+    return omega, accel * max_accel

@@ -15,12 +15,18 @@ from typing import NamedTuple
 
 import torch
 
+from formation.config import EnvConfig
 from formation.sim.events import Event
-from formation.sim.geometry import closest_approach_distance_sq, segment_point_distance_sq
+from formation.sim.geometry import (
+    closest_approach_distance_sq,
+    planar_norm,
+    segment_point_distance_sq,
+)
 from formation.sim.neighbours import use_grid, vehicle_hits
-from formation.sim.sensing import obstacle_offsets, pairwise_offsets
+from formation.sim.sensing import Senses, obstacle_offsets, pairwise_offsets
 
 __all__ = [
+    "step_events",
     "VehiclePairs",
     "vehicle_pairs",
     "disc_contact",
@@ -156,3 +162,48 @@ def episode_events(
     timeout = (step_count >= max_steps) & (root_event == Event.NONE)
     root_event = torch.where(timeout, Event.TIME_LIMIT, root_event)
     return root_event
+
+
+def step_events(
+    config: EnvConfig,
+    moves: tuple[torch.Tensor, torch.Tensor],
+    obstacles: torch.Tensor,
+    senses: Senses,
+    target: torch.Tensor,
+    step_count: torch.Tensor,
+    follower_only: tuple[int, torch.Tensor],
+) -> tuple[torch.Tensor, ...]:
+    """What a step of the env did: every vehicle's event ``(B, n)``, each env's ``(B,)``, whether
+    the leader reached the target ``(B,)``, which vehicles pay the collision penalty ``(B, n)``
+    and which followers touch a follower-only disc now ``(B, N)``.
+
+    Args:
+        config: the env's config.
+        moves: every vehicle's position before and after the step, ``(B, n, 2)`` each, m.
+        obstacles: ``(B, M, 3)`` discs ``(x, y, r)``, m; with ``k`` follower-only discs, the
+            last ``k``.
+        senses: what the vehicles sense after the step.
+        target: ``(2,)`` m; step_count: ``(B,)`` steps taken, this one included.
+        follower_only: ``k`` and which followers touched one of those discs before ``(B, N)``
+            (entering one pays once; those discs end nothing).
+    """
+    (old_pos, pos), (k, contact) = moves, follower_only
+    discs, surface = obstacles, senses.nearest_surface
+    if k:  # the ordinary discs only
+        discs = discs[:, :-k]
+        surface = (senses.offsets.distance[..., :-k] - discs[:, None, :, 2]).amin(-1)
+    r = config.vehicles.vehicle_radius
+    vehicle_event = collision_codes(
+        old_pos, pos, discs, surface, senses.pairwise, r, config.world.map_half_size
+    )
+    collided = vehicle_event > 0
+    to_target = target - pos[:, 0]
+    reached = (planar_norm(to_target) <= config.world.target_radius) & ~collided[:, 0]
+    vehicle_event[:, 0] = torch.where(reached, Event.GOAL, vehicle_event[:, 0])
+    root_event = episode_events(vehicle_event, reached, step_count, config.world.max_steps)
+    penalised = collided
+    if k:
+        now = touches_discs(old_pos[:, 1:], pos[:, 1:], obstacles[:, -k:], r)
+        penalised = torch.cat((collided[:, :1], collided[:, 1:] | (now & ~contact)), dim=1)
+        contact = now
+    return vehicle_event, root_event, reached, penalised, contact

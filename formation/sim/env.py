@@ -18,17 +18,23 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from formation.config import EnvConfig
-from formation.sim.actions import check_actions
-from formation.sim.collisions import collision_codes, episode_events, touches_discs
+from formation.sim.actions import check_actions, controls_of
+from formation.sim.collisions import step_events
+from formation.sim.disturbances import ActuationDelay, Faults, perceived
 from formation.sim.dynamics import leader_turn_range, unicycle_step
-from formation.sim.events import Event
 from formation.sim.features import observations
 from formation.sim.formations import draw_formations, slot_positions, start_positions
-from formation.sim.geometry import planar_norm
-from formation.sim.layouts import clear_starts, explicit_layout, fixed_layouts, sample_layouts
+from formation.sim.geometry import of_vehicles, planar_norm
+from formation.sim.layouts import (
+    clear_starts,
+    explicit_layout,
+    fixed_layouts,
+    leader_blind,
+    sample_layouts,
+)
 from formation.sim.neighbours import use_grid
 from formation.sim.outputs import pack
-from formation.sim.rewards import RewardInputs, reward_terms
+from formation.sim.rewards import RewardInputs, reward_terms, turn_changes
 from formation.sim.sensing import (
     Senses,
     obstacle_offsets,
@@ -142,9 +148,27 @@ class FormationEnv(EnvBase):
         return self._leader_blind
 
     def episode_parents(self) -> torch.Tensor:
-        """Each follower's parent in the current episode of every env, ``(B, N)`` vehicle
-        indices (0: the leader, ``j``: follower ``j - 1``)."""
-        return self.parent_index.expand(self.num_envs, -1).clone()
+        """Each follower's parent now in every env, ``(B, N)`` vehicle indices (0: the leader,
+        ``j``: follower ``j - 1``): the formation's, or after failures the nearest surviving
+        ancestor (``config.disturbances``)."""
+        return self._tree()[0].expand(self.num_envs, -1).clone()
+
+    @property
+    def failed(self) -> torch.Tensor:
+        """``(B, n)`` bool: the vehicles that have failed in the current episodes (frozen where
+        they stopped; ``config.disturbances.failures``)."""
+        if self._faults is not None:
+            return self._faults.failed
+        return torch.zeros(
+            self.batch_size + (self.num_vehicles,), dtype=torch.bool, device=self.device
+        )
+
+    def _tree(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each follower's parent ``(N,)`` or, with failures, ``(B, N)``, and its slot distance
+        and bearing ``(B, N)`` (m, rad) relative to that parent, now."""
+        if self._faults is None:
+            return self.parent_index, self._slot_distance, self._slot_bearing
+        return self._faults.parents, self._faults.distance, self._faults.bearing
 
     # ------------------------------------------------------------------ setup
     def _setup_geometry(self) -> None:
@@ -180,6 +204,7 @@ class FormationEnv(EnvBase):
 
     def _setup_obstacles(self, obstacles, bank_offset: int) -> None:
         cfg, b = self.config, self.num_envs
+        self._clearance = cfg.obstacles.vehicle_start_clearance + cfg.vehicles.vehicle_radius
         self._random_layouts = obstacles is None
         if cfg.randomization.draws_formations and not self._random_layouts:
             raise ValueError(
@@ -188,28 +213,22 @@ class FormationEnv(EnvBase):
                 "given; use config.evaluation() for fixed layouts"
             )
         # Follower-only discs (training only) are the last k of a random layout: the leader never
-        # senses them (_obstacle_offsets), they raise no event (_collide), and a follower's
-        # contact with one costs it the collision penalty (_entered_follower_only).
+        # senses them (_sense), they raise no event (_collide), a follower's contact with one
+        # costs it the collision penalty once (_collide).
         k = cfg.randomization.follower_only_obstacles if self._random_layouts else 0
-        self._follower_only = k
-        self._leader_blind = None
+        self._follower_only, self._leader_blind = k, None
         if obstacles is None:
             size = max(cfg.obstacles.max_obstacles, 1) + k
             layouts = explicit_layout([], cfg).expand(b, size, 3)
             if k:
                 self._follower_disc_config = cfg.replace(min_obstacles=k, max_obstacles=k)
-                blind = torch.zeros(1, self.num_vehicles, size, dtype=torch.bool)
-                blind[0, 0, size - k :] = True
-                self._leader_blind = blind.to(self.device)
+                self._leader_blind = leader_blind(self.num_vehicles, size, k).to(self.device)
         else:
             layouts = fixed_layouts(
-                obstacles, cfg, b, self.starts.cpu(), bank_offset, self._start_clearance()
+                obstacles, cfg, b, self.starts.cpu(), bank_offset, self._clearance
             )
         # (B, M, 3); random layouts are drawn at the first reset
         self.obstacles = layouts.to(self.device, torch.float32).clone()
-
-    def _start_clearance(self) -> float:
-        return self.config.obstacles.vehicle_start_clearance + self.config.vehicles.vehicle_radius
 
     def _allocate_state(self) -> None:
         b, n, dev = self.num_envs, self.num_vehicles, self.device
@@ -220,6 +239,9 @@ class FormationEnv(EnvBase):
         self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
         # each follower touching a follower-only disc at the last step (B, N): entering pays once
         self.follower_only_contact = torch.zeros(b, n - 1, dtype=torch.bool, device=dev)
+        d = self.config.disturbances
+        self._faults = Faults(self.formation, self.config, b, dev) if d.failures else None
+        self._delay = ActuationDelay(d.actuation_delay, b, n, dev) if d.actuation_delay else None
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _set_seed(self, seed: int | None) -> None:
@@ -232,17 +254,15 @@ class FormationEnv(EnvBase):
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         mask = mask.reshape(self.num_envs)
         self._reset_envs(mask)
-        if bool(mask.all()):
-            zeros = torch.zeros(
-                self.num_envs, self.num_vehicles, dtype=torch.int64, device=self.device
-            )
-            return self._observe(zeros, zeros[:, 0], terms=None)
         # A partial reset: EnvBase.reset keeps the other envs' entries from its input and takes
         # only the reset envs' from this output, so only those are computed; every other row
         # repeats the first reset env's (it is never read).
-        envs = mask.nonzero().squeeze(-1)
-        zeros = torch.zeros(envs.numel(), self.num_vehicles, dtype=torch.int64, device=self.device)
+        envs = None if bool(mask.all()) else mask.nonzero().squeeze(-1)
+        k = self.num_envs if envs is None else envs.numel()
+        zeros = torch.zeros(k, self.num_vehicles, dtype=torch.int64, device=self.device)
         observed = self._observe(zeros, zeros[:, 0], terms=None, envs=envs)
+        if envs is None:
+            return observed
         rows = (torch.cumsum(mask, 0) - 1).clamp_min(0)  # env -> its row in `observed`
         return observed[rows]
 
@@ -270,8 +290,12 @@ class FormationEnv(EnvBase):
                     )
                     new = torch.cat((new, extra), dim=1)
                 starts = self._starts[mask] if draws else self.starts
-                new = clear_starts(new, starts, self._start_clearance())
+                new = clear_starts(new, starts, self._clearance)
                 self.obstacles[mask] = new
+        if self._faults is not None:
+            self._faults.reset(mask, self._slot_distance, self._slot_bearing, self._gen)
+        if self._delay is not None:
+            self._delay.reset(mask)
 
     def _draw_formations(self, mask: torch.Tensor) -> None:
         """New slot distances, bearings, leader widths and starts for the envs in ``mask``."""
@@ -298,14 +322,25 @@ class FormationEnv(EnvBase):
     # ------------------------------------------------------------------ the step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         omega, accel = self._act(tensordict)
-        old_pos = self.position
-        turn_changes = self._turn_changes(omega)
+        old_pos, old_heading = self.position, self.heading
+        failed = None if self._faults is None else self._faults.step(self.step_count)
+        if failed is not None:  # a failed vehicle stands still
+            omega, accel = omega.masked_fill(failed, 0.0), accel.masked_fill(failed, 0.0)
+        changes = turn_changes(self.config, omega, self.turn_rate)
         self._move(omega, accel)
+        if failed is not None:
+            self.position = torch.where(failed.unsqueeze(-1), old_pos, self.position)
+            self.heading = torch.where(failed, old_heading, self.heading)
+            self.speed = self.speed.masked_fill(failed, 0.0)
         senses = self._sense(self.position, self.heading, self.obstacles, with_pairwise=True)
         vehicle_event, root_event, reached, penalised = self._collide(old_pos, senses)
         slots = self.formation_slots()
         slot_error = planar_norm(slots - self.position[:, 1:])  # (B, N), m
-        terms = self._rewards(old_pos, slot_error, reached, penalised, senses, turn_changes)
+        terms = self._rewards(old_pos, slot_error, reached, penalised, senses, changes)
+        if failed is not None:  # a failed follower earns nothing
+            terms["followers"] = {
+                k: v.masked_fill(failed[:, 1:, None], 0) for k, v in terms["followers"].items()
+            }
         return self._observe(vehicle_event, root_event, terms, (slots, slot_error), senses)
 
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -315,18 +350,8 @@ class FormationEnv(EnvBase):
         a_f = tensordict.get(("followers", "action"), None)
         if self.validate_actions:
             check_actions(a_l, a_f, self.num_envs, self.num_followers)
-        return self.action_controls(torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1), a_f[..., 1])
-
-    def _turn_changes(self, omega: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        """The changes of turn rate / twice the limit, ``(B,)`` leader and ``(B, N)``
-        followers, where a reward term weighs them (None elsewhere)."""
-        cfg, last = self.config, self.turn_rate
-        leader = followers = None
-        if cfg.rewards.leader_turn_change_weight > 0:
-            leader = (omega[:, 0] - last[:, 0]) / (2 * cfg.vehicles.leader_max_turn_rate)
-        if cfg.rewards.follower_turn_change_weight > 0:
-            followers = (omega[:, 1:] - last[:, 1:]) / (2 * cfg.vehicles.follower_max_turn_rate)
-        return leader, followers
+        controls = self.action_controls(torch.cat((a_l[..., 0], a_f[..., 0]), dim=-1), a_f[..., 1])
+        return controls if self._delay is None else self._delay(*controls)
 
     def _move(self, omega: torch.Tensor, accel: torch.Tensor) -> None:
         self.position, self.heading, self.speed = unicycle_step(
@@ -362,34 +387,16 @@ class FormationEnv(EnvBase):
     def _collide(self, old_pos: torch.Tensor, senses: Senses):
         """Every vehicle's event ``(B, n)``, each env's ``(B,)``, whether the leader reached the
         target ``(B,)`` and which vehicles pay the collision penalty ``(B, n)``."""
-        cfg, pos = self.config, self.position
-        discs, surface = self.obstacles, senses.nearest_surface
-        if self._follower_only:  # the ordinary discs only
-            k = self._follower_only
-            discs = discs[:, :-k]
-            surface = (senses.offsets.distance[..., :-k] - discs[:, None, :, 2]).amin(-1)
-        vehicle_event = collision_codes(
-            old_pos,
-            pos,
-            discs,
-            surface,
-            senses.pairwise,
-            cfg.vehicles.vehicle_radius,
-            cfg.world.map_half_size,
+        *events, self.follower_only_contact = step_events(
+            self.config,
+            (old_pos, self.position),
+            self.obstacles,
+            senses,
+            self.target,
+            self.step_count,
+            (self._follower_only, self.follower_only_contact),
         )
-        collided = vehicle_event > 0
-        after = planar_norm(self.target - pos[:, 0])
-        reached = (after <= cfg.world.target_radius) & ~collided[:, 0]
-        vehicle_event[:, 0] = torch.where(reached, Event.GOAL, vehicle_event[:, 0])
-        root_event = episode_events(vehicle_event, reached, self.step_count, cfg.world.max_steps)
-        penalised = collided
-        if self._follower_only:
-            k, r = self._follower_only, cfg.vehicles.vehicle_radius
-            contact = touches_discs(old_pos[:, 1:], pos[:, 1:], self.obstacles[:, -k:], r)
-            entered = contact & ~self.follower_only_contact  # entering pays once
-            self.follower_only_contact = contact
-            penalised = torch.cat((collided[:, :1], collided[:, 1:] | entered), dim=1)
-        return vehicle_event, root_event, reached, penalised
+        return events
 
     def _rewards(self, old_pos, slot_error, reached, penalised, senses: Senses, turn_changes):
         """Every reward term of both groups, ``(B, n_group, 1)`` each."""
@@ -404,8 +411,8 @@ class FormationEnv(EnvBase):
                 half_width=self._half_width,
                 leader_turn_change=turn_changes[0],
                 slot_error=slot_error,
-                slot_distance=self._slot_distance,
-                heading_error=self.heading.index_select(1, self.parent_index) - self.heading[:, 1:],
+                slot_distance=self._tree()[1],
+                heading_error=of_vehicles(self.heading, self._tree()[0]) - self.heading[:, 1:],
                 followers_collided=penalised[:, 1:],
                 follower_turn_change=turn_changes[1],
             )
@@ -415,22 +422,10 @@ class FormationEnv(EnvBase):
     def action_controls(
         self, turn: torch.Tensor, accel: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The physical controls that actions would give at this step of every env.
-
-        Args:
-            turn: ``(B, n, *k)`` every vehicle's turn action (the leader first) and ``accel``
-                ``(B, N, *k)`` the followers' accelerations, each clamped to [-1, 1]; ``*k``:
-                any trailing dims, e.g. candidate actions.
-
-        Returns:
-            ``(omega, accel)``, ``(B, n, *k)`` each: turn rates within each vehicle's turn range
-            of this episode (rad/s) and accelerations (m/s^2; 0 for the leader).
-        """
-        tail = (1,) * (turn.ndim - 2)
-        turn_range = self._turn_range.view(*self._turn_range.shape, *tail)
-        omega = turn.clamp(-1.0, 1.0) * turn_range
-        accel = torch.cat((torch.zeros_like(accel[:, :1]), accel.clamp(-1.0, 1.0)), dim=1)
-        return omega, accel * self.config.vehicles.follower_max_accel
+        """The physical controls that actions would give at this step of every env, before any
+        actuation delay: :func:`~formation.sim.actions.controls_of` with this episode's turn
+        ranges; ``turn`` ``(B, n, *k)``, ``accel`` ``(B, N, *k)``."""
+        return controls_of(turn, accel, self._turn_range, self.config.vehicles.follower_max_accel)
 
     def formation_slots(
         self,
@@ -447,10 +442,11 @@ class FormationEnv(EnvBase):
         """
         position = self.position if position is None else position
         heading = self.heading if heading is None else heading
-        bearing, distance = self._slot_bearing, self._slot_distance
+        parents, distance, bearing = self._tree()
         if envs is not None:
             bearing, distance = bearing[envs], distance[envs]
-        return slot_positions(position, heading, self.parent_index, distance, bearing)
+            parents = parents if parents.ndim == 1 else parents[envs]
+        return slot_positions(position, heading, parents, distance, bearing)
 
     # ------------------------------------------------------------------ observations
     def _observe(
@@ -467,22 +463,28 @@ class FormationEnv(EnvBase):
         cfg = self.config
         pos, heading, speed = self.position, self.heading, self.speed
         turn_rate, obstacles, step_count = self.turn_rate, self.obstacles, self.step_count
-        distance, half_width = self._slot_distance, self._half_width
-        turn_range = self._turn_range[:, 0]
+        parents, distance, _ = self._tree()
+        half_width, turn_range = self._half_width, self._turn_range[:, 0]
         if envs is not None:
             pos, heading, speed, turn_rate = pos[envs], heading[envs], speed[envs], turn_rate[envs]
             obstacles, step_count = obstacles[envs], step_count[envs]
             distance, half_width, turn_range = distance[envs], half_width[envs], turn_range[envs]
+            parents = parents if parents.ndim == 1 else parents[envs]
         if slots is None or senses is None:
             senses = self._sense(pos, heading, obstacles)
             slot = self.formation_slots(pos, heading, envs)
             slots = (slot, planar_norm(slot - pos[:, 1:]))
+        seen_pos, seen_heading, seen_senses, seen_slot = pos, heading, senses, slots[0]
+        if cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0:
+            seen_pos, seen_heading = perceived(pos, heading, cfg, self._gen)
+            seen_senses = self._sense(seen_pos, seen_heading, obstacles)
+            seen_slot = self.formation_slots(seen_pos, seen_heading, envs)
         leader_obs, follower_obs = observations(
             cfg,
-            (pos, heading, speed, turn_rate),
-            senses,
-            slots[0],
-            self.parent_index,
+            (seen_pos, seen_heading, speed, turn_rate),
+            seen_senses,
+            seen_slot,
+            parents,
             self.max_turn_rate,
             self.target,
             self.initial_distance,

@@ -40,13 +40,34 @@ STATE_TENSORS = (
     "_starts",
 )
 """The env's tensors that change from episode to episode or step to step (the turn ranges
-follow from ``_radius``)."""
+follow from ``_radius``); with disturbances also those of its ``_faults`` and ``_delay``
+(``STATE`` of :class:`~formation.sim.disturbances.Faults` and
+:class:`~formation.sim.disturbances.ActuationDelay`), saved as ``"_faults.<name>"``."""
+
+
+def _holders(env) -> dict[str, object]:
+    """``{prefix: object}``: the env and its disturbance states, each with the names it saves."""
+    out = {"": (env, STATE_TENSORS)}
+    for attr in ("_faults", "_delay"):
+        part = getattr(env, attr, None)
+        if part is not None:
+            out[attr + "."] = (part, part.STATE)
+    return out
+
+
+def _tensors(env):
+    """``(key, holder, attribute)`` of every saved tensor of ``env``."""
+    return [
+        (prefix + name, holder, name)
+        for prefix, (holder, names) in _holders(env).items()
+        for name in names
+    ]
 
 
 def episode_state(env) -> dict[str, torch.Tensor]:
     """Copies of ``env``'s running state (:data:`STATE_TENSORS`, on the CPU) and its
     generator's state (``"generator"``)."""
-    state = {name: getattr(env, name).detach().cpu().clone() for name in STATE_TENSORS}
+    state = {key: getattr(h, name).detach().cpu().clone() for key, h, name in _tensors(env)}
     state["generator"] = env.generator.get_state()
     return state
 
@@ -58,18 +79,22 @@ def load_episode_state(env, state: Mapping[str, torch.Tensor]) -> None:
         ValueError: ``state`` lacks a tensor, or one has another shape than ``env``'s (another
             formation or batch size).
     """
-    for name in (*STATE_TENSORS, "generator"):
-        if name not in state:
-            raise ValueError(f"the episode state has no {name!r}")
-    for name in STATE_TENSORS:
-        mine, theirs = getattr(env, name), state[name]
+    tensors = _tensors(env)
+    for key in (*(k for k, _, _ in tensors), "generator"):
+        if key not in state:
+            raise ValueError(
+                f"the episode state has no {key!r} (saved from an env of another config?)"
+            )
+    for key, holder, name in tensors:
+        mine, theirs = getattr(holder, name), state[key]
         if tuple(mine.shape) != tuple(theirs.shape):
             raise ValueError(
-                f"the episode state's {name!r} has shape {tuple(theirs.shape)}, this env's "
+                f"the episode state's {key!r} has shape {tuple(theirs.shape)}, this env's "
                 f"{tuple(mine.shape)}: restore it into an env of the same formation and num_envs"
             )
-    for name in STATE_TENSORS:
-        setattr(env, name, state[name].to(device=env.device, dtype=getattr(env, name).dtype))
+    for key, holder, name in tensors:
+        value = state[key].to(device=env.device, dtype=getattr(holder, name).dtype)
+        setattr(holder, name, value)
     env._set_turn_range()
     env.generator.set_state(state["generator"])
 

@@ -24,7 +24,7 @@ from typing import Literal, NamedTuple
 import torch
 
 from formation.config import EnvConfig, Sensing
-from formation.sim.geometry import body_components
+from formation.sim.geometry import body_components, of_vehicles
 from formation.sim.sensing import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES, Senses, neighbour_features
 
 __all__ = [
@@ -414,7 +414,7 @@ def observations(
             ``turn_rate (b, n)`` rad/s (the last applied), world frame, the leader first.
         senses: what the vehicles sense at this state.
         slots: ``(b, N, 2)`` the followers' slots, world frame, m.
-        parent_index: ``(N,)`` each follower's parent (vehicle index).
+        parent_index: ``(N,)`` each follower's parent (vehicle index), or ``(b, N)`` per env.
         max_turn_rate: ``(n,)`` each vehicle's turn-rate limit, rad/s.
         target: ``(2,)`` m; initial_distance: the leader's start distance to it, m.
         episode: ``slot_distance (b, N)`` m, ``half_width (b,)`` m and ``turn_range (b,)``
@@ -450,10 +450,10 @@ def observations(
             slot_forward=forward,
             slot_left=left,
             slot_distance=distance,
-            relative_heading=heading.index_select(1, idx) - heading[:, 1:],
+            relative_heading=of_vehicles(heading, idx) - heading[:, 1:],
             speed=speed[:, 1:],
-            parent_speed=speed.index_select(1, idx),
-            parent_turn_fraction=turn_fraction.index_select(1, idx),
+            parent_speed=of_vehicles(speed, idx),
+            parent_turn_fraction=of_vehicles(turn_fraction, idx),
             neighbour_block=neighbour_features(pos, heading, config, senses.pairwise),
             turn_fraction=turn_fraction[:, 1:],
         ),

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import torch
 
 from formation.config import EnvConfig
+from formation.sim.geometry import of_vehicles
 from formation.tree import Formation, FormationError
 
 __all__ = [
@@ -207,9 +208,9 @@ def slot_positions(
 
     Args:
         position: ``(b, n, 2)`` m; heading: ``(b, n)`` rad; every vehicle, the leader first.
-        parent_index: ``(N,)`` each follower's parent (vehicle index).
+        parent_index: ``(N,)`` each follower's parent (vehicle index), or ``(b, N)`` per env.
         distance, bearing: ``(b, N)`` the slots' distances (m) and bearings (rad).
     """
-    angle = heading.index_select(1, parent_index) + bearing
+    angle = of_vehicles(heading, parent_index) + bearing
     offset = torch.stack((torch.cos(angle), torch.sin(angle)), dim=-1)
-    return position.index_select(1, parent_index) + distance.unsqueeze(-1) * offset
+    return of_vehicles(position, parent_index) + distance.unsqueeze(-1) * offset

@@ -18,6 +18,7 @@ __all__ = [
     "closest_approach_distance_sq",
     "smallest_k",
     "push_out_of_discs",
+    "of_vehicles",
 ]
 
 # Performance notes for the CPU kernels these functions run on (measured at 1024 envs x 9
@@ -211,3 +212,12 @@ def push_out_of_discs(
         ),
         dim=-1,
     )
+
+
+def of_vehicles(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values[:, index]`` for ``values`` ``(b, n, *rest)``: ``index`` ``(N,)`` picks the same
+    vehicles in every env, ``(b, N)`` each env's own (a tree that changes per env)."""
+    if index.ndim == 1:
+        return values.index_select(1, index)
+    shape = (*index.shape, *values.shape[2:])
+    return values.gather(1, index.view(*index.shape, *([1] * (values.ndim - 2))).expand(shape))

@@ -15,6 +15,7 @@ import torch
 from formation.config import EnvConfig
 
 __all__ = [
+    "leader_blind",
     "sample_layouts",
     "evaluation_bank",
     "validation_bank",
@@ -233,3 +234,11 @@ def fixed_layouts(
     else:
         layouts = explicit_layout(obstacles, cfg).expand(b, -1, -1)
     return layouts
+
+
+def leader_blind(num_vehicles: int, size: int, follower_only: int) -> torch.Tensor:
+    """``(1, n, size)`` bool: true for the leader's row and the last ``follower_only`` discs of a
+    layout of ``size`` (the discs that only the followers sense and hit)."""
+    blind = torch.zeros(1, num_vehicles, size, dtype=torch.bool)
+    blind[0, 0, size - follower_only :] = True
+    return blind

@@ -21,6 +21,7 @@ import torch
 from formation.config import EnvConfig
 
 __all__ = [
+    "turn_changes",
     "Term",
     "TERMS",
     "RewardInputs",
@@ -189,6 +190,20 @@ TERMS: tuple[Term, ...] = (
 
 LEADER_TERMS = tuple(t.name for t in TERMS if t.group == "leader")
 FOLLOWER_TERMS = tuple(t.name for t in TERMS if t.group == "followers")
+
+
+def turn_changes(
+    config: EnvConfig, omega: torch.Tensor, last: torch.Tensor
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The changes from the last applied turn rates ``last`` to ``omega`` ``(B, n)`` (rad/s),
+    over twice the limit: ``(B,)`` the leader's and ``(B, N)`` the followers', where a reward
+    term weighs them (None elsewhere)."""
+    leader = followers = None
+    if config.rewards.leader_turn_change_weight > 0:
+        leader = (omega[:, 0] - last[:, 0]) / (2 * config.vehicles.leader_max_turn_rate)
+    if config.rewards.follower_turn_change_weight > 0:
+        followers = (omega[:, 1:] - last[:, 1:]) / (2 * config.vehicles.follower_max_turn_rate)
+    return leader, followers
 
 
 def reward_terms(inputs: RewardInputs) -> dict[str, dict[str, torch.Tensor]]:

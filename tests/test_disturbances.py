@@ -1,0 +1,246 @@
+"""Disturbances (formation.sim.disturbances): failing followers and their re-parenting, noisy
+sensing, actuation delay; their config errors and their evaluation."""
+
+import math
+
+import pytest
+import torch
+
+from formation import EnvConfig, FormationEnv
+from formation.control.classical import ClassicalController
+from formation.evaluation import evaluate
+from formation.evaluation.suites import suite
+from formation.evaluation.tables import to_markdown
+from formation.sim.disturbances import Faults, ancestor_matrix
+from formation.sim.formations import slot_positions
+from formation.tree import Formation
+
+
+def failures(k: int, **more) -> EnvConfig:
+    return EnvConfig().replace(**{"disturbances.failures": k}, **more)
+
+
+def brute_force_parents(parent_index: list[int], failed: list[bool]) -> list[int]:
+    """Each follower's nearest surviving ancestor, by walking up the tree."""
+    out = []
+    for j in range(len(parent_index)):
+        p = parent_index[j]
+        while failed[p]:
+            p = parent_index[p - 1]
+        out.append(p)
+    return out
+
+
+def test_ancestor_matrix_of_a_chain_and_of_recursive_27():
+    chain = Formation.chain(4)  # leader <- f1 <- f2 <- f3
+    anc = ancestor_matrix(chain.parent_index, chain.depth)
+    assert anc.tolist() == [
+        [False, False, False, False],
+        [True, False, False, False],
+        [True, True, False, False],
+        [True, True, True, False],
+    ]
+    tree = Formation.preset("recursive-27")
+    anc = ancestor_matrix(tree.parent_index, tree.depth)
+    levels = torch.cat((torch.zeros(1, dtype=torch.long), tree.levels))
+    assert anc.sum(-1).tolist() == levels.tolist()  # a vehicle has as many ancestors as its level
+
+
+@pytest.mark.parametrize("name", ["paper-9", "recursive-27"])
+def test_reparenting_matches_walking_up_the_tree_in_every_env(name):
+    tree = Formation.preset(name)
+    b, n = 64, tree.num_vehicles
+    faults = Faults(tree, failures(0), b, "cpu")
+    faults.reset(
+        torch.ones(b, dtype=torch.bool),
+        tree.distances.expand(b, -1),
+        tree.bearings.expand(b, -1),
+        torch.Generator().manual_seed(0),
+    )
+    g = torch.Generator().manual_seed(1)
+    faults.failed = torch.rand(b, n, generator=g) < 0.4
+    faults.failed[:, 0] = False
+    faults.step(torch.zeros(b, dtype=torch.long))
+    parents = tree.parent_index.tolist()
+    for e in range(b):
+        expected = brute_force_parents(parents, faults.failed[e].tolist())
+        assert faults.parents[e].tolist() == expected
+
+
+def test_a_reparented_slot_is_where_the_formation_puts_that_vehicle():
+    """With every vehicle at its nominal slot and one heading, the slot a follower gets from its
+    new parent is its own nominal position: the formation keeps its shape."""
+    tree = Formation.preset("recursive-27")
+    b = 5
+    faults = Faults(tree, failures(0), b, "cpu")
+    faults.reset(
+        torch.ones(b, dtype=torch.bool),
+        tree.distances.expand(b, -1),
+        tree.bearings.expand(b, -1),
+        torch.Generator().manual_seed(0),
+    )
+    faults.failed[:, 1 + torch.arange(3)] = True  # the leader's three followers
+    faults.failed[2, 1 + torch.arange(3, 9)] = True  # and, in env 2, their first followers too
+    faults.step(torch.zeros(b, dtype=torch.long))
+    assert bool((faults.parents != tree.parent_index).any())
+    heading = 0.7
+    nominal = tree.nominal_offsets()  # leader heading north
+    turn = heading - math.pi / 2
+    rot = torch.tensor([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    position = (nominal @ rot.T).expand(b, -1, -1)
+    headings = torch.full((b, tree.num_vehicles), heading)
+    slots = slot_positions(position, headings, faults.parents, faults.distance, faults.bearing)
+    torch.testing.assert_close(slots, position[:, 1:], atol=1e-4, rtol=0)
+
+
+def test_a_failed_follower_stops_and_stays_its_followers_reparent():
+    env = FormationEnv("recursive-27", num_envs=8, obstacles=[], config=failures(2), seed=0)
+    policy = ClassicalController(env)
+    td = env.reset()
+    steps = env._faults.fail_step.clone()
+    vehicles = env._faults.fail_vehicle.clone()
+    assert bool(((steps >= 40) & (steps <= 90)).all())  # 20-45 s at dt = 0.5 s
+    assert bool((vehicles >= 1).all()) and bool((vehicles[:, 0] != vehicles[:, 1]).all())
+    held = None
+    for t in range(100):
+        td = env.step(policy(td))["next"]
+        if t == 95:
+            held = env.position.clone()
+    assert bool(env.failed.sum(-1).eq(2).all())
+    assert not bool(env.failed[:, 0].any())
+    failed = env.failed
+    torch.testing.assert_close(env.position[failed], held[failed], atol=0, rtol=0)
+    assert bool((env.speed[failed] == 0).all())
+    parents = env.episode_parents()
+    for e in range(8):
+        expected = brute_force_parents(env.formation.parent_index.tolist(), failed[e].tolist())
+        assert parents[e].tolist() == expected
+    assert not bool(failed.gather(1, parents).any())  # nobody follows a failed vehicle
+    # a failed follower earns nothing
+    assert bool((td["followers", "reward"][failed[:, 1:]] == 0).all())
+
+
+def test_no_disturbance_draws_nothing_and_the_default_is_unchanged():
+    base = FormationEnv("paper-9", num_envs=4, obstacles=None, seed=3)
+    off = FormationEnv("paper-9", num_envs=4, obstacles=None, seed=3, config=EnvConfig())
+    base.reset(), off.reset()
+    assert torch.equal(base.generator.get_state(), off.generator.get_state())
+    assert base.episode_parents().equal(base.formation.parent_index.expand(4, -1))
+    assert not bool(base.failed.any())
+
+
+def _rollout(env, actions):
+    td = env.reset()
+    out = []
+    for a_l, a_f in actions:
+        td.set(("leader", "action"), a_l)
+        td.set(("followers", "action"), a_f)
+        td = env.step(td)["next"]
+        out.append(td)
+    return out
+
+
+def _actions(env, steps, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    b, nf = env.num_envs, env.num_followers
+    return [
+        (torch.rand(b, 1, 1, generator=g) * 2 - 1, torch.rand(b, nf, 2, generator=g) * 2 - 1)
+        for _ in range(steps)
+    ]
+
+
+def test_noise_changes_the_observations_only():
+    noisy_cfg = EnvConfig().replace(
+        **{"disturbances.position_noise": 0.5, "disturbances.heading_noise": 0.05}
+    )
+    clean = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0)
+    noisy = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0, config=noisy_cfg)
+    actions = _actions(clean, 30)
+    for a, b in zip(_rollout(clean, actions), _rollout(noisy, actions), strict=True):
+        for key in ("position", "heading", "reward", "slot_error", "event"):
+            assert torch.equal(a["followers", key], b["followers", key]), key
+        assert torch.equal(a["leader", "position"], b["leader", "position"])
+        assert not torch.equal(a["followers", "observation"], b["followers", "observation"])
+        assert not torch.equal(a["leader", "observation"], b["leader", "observation"])
+
+
+def test_a_one_step_delay_applies_the_previous_action():
+    delayed_cfg = EnvConfig().replace(**{"disturbances.actuation_delay": 1})
+    plain = FormationEnv("paper-3", num_envs=3, obstacles="bank", seed=0)
+    delayed = FormationEnv("paper-3", num_envs=3, obstacles="bank", seed=0, config=delayed_cfg)
+    actions = _actions(plain, 20)
+    zero = tuple(torch.zeros_like(a) for a in actions[0])
+    late = _rollout(plain, [zero, *actions[:-1]])
+    for a, b in zip(late, _rollout(delayed, actions), strict=True):
+        for group in ("leader", "followers"):
+            assert torch.equal(a[group, "position"], b[group, "position"])
+            assert torch.equal(a[group, "observation"], b[group, "observation"])
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"disturbances.failures": -1}, "failures must be >= 0"),
+        ({"disturbances.position_noise": -0.1}, "position_noise must be >= 0"),
+        ({"disturbances.actuation_delay": -1}, "actuation_delay must be >= 0"),
+        (
+            {"disturbances.failure_earliest_time": 50.0, "disturbances.failure_latest_time": 40.0},
+            "failure_earliest_time <= failure_latest_time",
+        ),
+    ],
+)
+def test_bad_disturbances_are_named(changes, message):
+    with pytest.raises(ValueError, match=message):
+        EnvConfig().replace(**changes)
+
+
+def test_more_failures_than_followers_or_a_window_past_the_episode_are_refused():
+    with pytest.raises(ValueError, match="only 2 followers"):
+        FormationEnv("paper-3", config=failures(3))
+    late = failures(1).replace(
+        disturbances={"failure_earliest_time": 300.0, "failure_latest_time": 400.0}
+    )
+    with pytest.raises(ValueError, match="before the episode's limit"):
+        FormationEnv("paper-3", config=late)
+
+
+def test_evaluation_counts_failures_and_leaves_failed_followers_out_of_the_error():
+    result = evaluate("classical", "paper-9", config=failures(1), num_layouts=4)
+    assert result["failures"]["failed_per_episode"] == 1.0
+    assert 0.0 <= result["failures"]["hit_failed_rate"] <= 1.0
+    assert "hit failed" in to_markdown([result])
+    plain = evaluate("classical", "paper-9", num_layouts=4)
+    assert "failures" not in plain and "hit failed" not in to_markdown([plain])
+
+
+def test_the_failure_and_noise_suites():
+    labels = [e.label for e in suite("failures")]
+    assert labels[0] == "paper-5 1 failed" and len(labels) == 6
+    entries = suite("noise-delay")
+    assert {e.env.get("disturbances.actuation_delay") for e in entries} == {None, 1}
+    for entry in entries:  # every entry builds its env
+        EnvConfig().replace(**entry.env)
+
+
+def test_the_episode_state_holds_the_failures_and_the_delay_queue():
+    from formation.sim.episode_state import episode_state, load_episode_state
+
+    cfg = failures(2).replace(**{"disturbances.actuation_delay": 1})
+    env = FormationEnv("paper-9", num_envs=4, obstacles="bank", config=cfg, seed=0)
+    actions = _actions(env, 120)
+    _rollout(env, actions[:100])  # both failures are due by step 90
+    saved = episode_state(env)
+    assert bool(saved["_faults.failed"].any()) and "_delay._queue" in saved
+    other = FormationEnv("paper-9", num_envs=4, obstacles="bank", config=cfg, seed=7)
+    other.reset()
+    load_episode_state(other, saved)
+    for a_l, a_f in actions[100:]:
+        for e in (env, other):
+            td = e.full_action_spec.zero()
+            td.set(("leader", "action"), a_l)
+            td.set(("followers", "action"), a_f)
+            e.step(td)
+        assert torch.equal(env.position, other.position)
+        assert torch.equal(env.episode_parents(), other.episode_parents())
+    with pytest.raises(ValueError, match="no '_faults.failed'"):
+        load_episode_state(other, {k: v for k, v in saved.items() if k != "_faults.failed"})
