@@ -99,7 +99,15 @@ def test_random_tree_arguments_are_checked(kwargs):
 
 # ------------------------------------------------------------------ suites
 def test_suites_list_what_they_claim():
-    assert list(SUITES) == ["bank", "dense", "chains", "lines", "random-trees"]
+    assert list(SUITES) == [
+        "bank",
+        "dense",
+        "chains",
+        "lines",
+        "random-trees",
+        "failures",
+        "noise-delay",
+    ]
     presets = ["paper-3", "paper-5", "paper-9", "recursive-27"]
     assert [e.formation for e in suite("bank")] == [Formation.preset(p) for p in presets]
     assert all(not e.env for e in suite("bank"))

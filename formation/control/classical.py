@@ -81,6 +81,9 @@ class ClassicalController(TensorDictModuleBase):
         self.formation, self.config = env.formation, env.config
         # A closure, not an attribute: the env (an nn.Module) must not become a submodule.
         self._obstacles = lambda: env.obstacles
+        faults = env.config.disturbances.failures > 0
+        self._parents = env.episode_parents if faults else None
+        self._failed = (lambda: env.failed) if faults else None
         self.in_keys = [
             (group, key)
             for group in ("leader", "followers")
@@ -123,14 +126,25 @@ class ClassicalController(TensorDictModuleBase):
         vehicles = self.config.vehicles
         state = state if state is not None else self._state(tensordict)
         slot = tensordict.get(("followers", "slot"))
+        parents = failed = None
+        if self._parents is not None:
+            parents, failed = self._parents(), self._failed()
         if envs is not None:
             state = tuple(s[envs] for s in state)
             slot = slot[envs]
+            parents, failed = (None, None) if parents is None else (parents[envs], failed[envs])
         position, heading, speed, obstacles, leader_turn = state
         # the formation turns as a rigid body at the leader's turn rate, within its soft limit
         limit = self.leader.turn_limit
         omega, accel = self.followers.controls(
-            position, heading, speed, slot, leader_turn.clamp(-limit, limit), obstacles
+            position,
+            heading,
+            speed,
+            slot,
+            leader_turn.clamp(-limit, limit),
+            obstacles,
+            parents,
+            failed,
         )
         return torch.stack(
             (omega / vehicles.follower_max_turn_rate, accel / vehicles.follower_max_accel), dim=-1

@@ -98,6 +98,8 @@ class FollowerLaw(torch.nn.Module):
         slot: torch.Tensor,
         formation_turn: torch.Tensor,
         obstacles: torch.Tensor,
+        parents: torch.Tensor | None = None,
+        failed: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Every follower's turn rate and acceleration.
 
@@ -108,13 +110,18 @@ class FollowerLaw(torch.nn.Module):
             formation_turn: ``(B, 1)`` or ``(B, N)`` the turn rate that rotates each slot about
                 its parent, rad/s.
             obstacles: ``(B, M, 3)`` discs ``(x, y, r)``, m.
+            parents: ``(B, N)`` each follower's parent now, vehicle index (default: the
+                formation's, :attr:`parent_index`; after failures, the env's
+                ``episode_parents()``).
+            failed: ``(B, n)`` bool, the vehicles that have failed (they stand still).
 
         Returns:
             ``(omega, accel)``: ``(B, N)`` rad/s and m/s^2, within the env's limits.
         """
         vehicles = self.config.vehicles
         own_pos, own_heading, own_speed = position[:, 1:], heading[:, 1:], speed[:, 1:]
-        parents = self.parent_index.expand(position.shape[0], -1)
+        if parents is None:
+            parents = self.parent_index.expand(position.shape[0], -1)
         parent_pos = position.gather(1, parents.unsqueeze(-1).expand(-1, -1, 2))
         parent_heading, parent_speed = heading.gather(1, parents), speed.gather(1, parents)
         # The turn rate, capped so that its rotation moves the slot at most
@@ -138,7 +145,8 @@ class FollowerLaw(torch.nn.Module):
         size = torch.minimum(POSITION_GAIN * dist, brake).clamp(max=MAX_CORRECTION)
         correction = error * (size / dist.clamp_min(1e-6))
         nominal = slot_vel + correction
-        velocity = nominal + self._neighbour_repulsion(position, heading, speed, nominal)
+        moving = nominal if failed is None else nominal.masked_fill(failed[:, 1:, None], 0.0)
+        velocity = nominal + self._neighbour_repulsion(position, heading, speed, moving)
         # Path frame: along the slot's motion (the parent's heading if the slot is ~still).
         slot_speed = torch.linalg.vector_norm(slot_vel, dim=-1, keepdim=True)
         along_dir = torch.where(slot_speed > 0.5, slot_vel / slot_speed.clamp_min(1e-6), parent_dir)

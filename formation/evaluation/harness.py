@@ -28,6 +28,9 @@ each step, ``t = dt, 2 dt, ..., T dt``, so the reset state is not counted):
   ends ``target_radius`` short of the centre, so it scores slightly below 1).
 - ``returns``: per group, the mean over episodes of the per-vehicle sum of rewards, averaged over
   the group's vehicles; ``reward_terms``: the same for each named reward term.
+- with failures (``config.disturbances.failures``): a failed follower's slot error counts only
+  until it fails; ``failures`` holds ``failed_per_episode`` and ``hit_failed_rate`` (the share
+  of episodes in which a vehicle came into contact with a failed one).
 
 A metric without data (no successful episode; no episode reaching ``settle_time``) is ``None``.
 """
@@ -212,6 +215,8 @@ def _metrics(
     err = rec["slot_error"]  # [T, B, N]
     d = env.slot_distance.to(err)  # [N]
     m = alive.unsqueeze(-1).expand_as(err)
+    if "failed" in rec:  # a failed follower's error no longer counts
+        m = m & ~rec["failed"]
     settled_mask = m & (time >= settle_time - 1e-6).view(-1, 1, 1)
     per = {
         "mean": _masked_mean(err, m, 0),
@@ -267,6 +272,7 @@ def _metrics(
             "settled_episodes": settled_episodes,
         },
         "returns": {g: float(ret[g].mean()) for g in GROUPS},
+        **_failure_summary(rec, alive),
         "reward_terms": {g: {k: float(v.mean()) for k, v in term_sums[g].items()} for g in GROUPS},
     }
     names = [Event(int(c)).name.lower() for c in event.tolist()]
@@ -285,6 +291,23 @@ def _metrics(
         "return_followers": ret["followers"].mean(-1).tolist(),
     }
     return {"summary": summary, "episodes": episodes}
+
+
+def _failure_summary(rec: dict[str, torch.Tensor], alive: torch.Tensor) -> dict:
+    """``{"failures": {...}}`` with failures (``config.disturbances.failures``), else ``{}``:
+    ``failed_per_episode`` (followers out by the episode's end, mean), ``hit_failed_rate``
+    (share of episodes in which a vehicle came into contact with a failed one)."""
+    if "failed" not in rec:
+        return {}
+    steps = alive.sum(0).clamp_min(1) - 1  # each episode's last step
+    last = rec["failed"].gather(0, steps.view(1, -1, 1).expand(1, -1, rec["failed"].shape[-1]))
+    hit = (rec["failed_hit"] & alive).any(0)
+    return {
+        "failures": {
+            "failed_per_episode": float(last[0].sum(-1).float().mean()),
+            "hit_failed_rate": float(hit.float().mean()),
+        }
+    }
 
 
 def _nan_to_none(x: torch.Tensor) -> list:

@@ -18,6 +18,7 @@ from formation.config import EnvConfig
 from formation.control.shield import shielded
 from formation.evaluation.policies import resolve_policy, spec_env_config
 from formation.sim.env import FormationEnv
+from formation.sim.events import Event
 from formation.sim.layouts import INACTIVE
 
 __all__ = ["run_episodes", "record_episode", "active_discs"]
@@ -55,7 +56,10 @@ def run_episodes(policy, env: FormationEnv) -> dict[str, torch.Tensor]:
         1]``, ``follower_reward`` ``[T, B, N]``, and ``"<group>/<term>"`` for every reward
         term; the first-episode mask ``alive`` ``[T, B]``; ``length`` ``[B]`` (steps of the
         first episode), ``event`` ``[B]`` (its root event code, 0 if unfinished),
-        ``finished`` ``[B]`` and ``start`` ``[B, 2]`` (the leader's start, m).
+        ``finished`` ``[B]`` and ``start`` ``[B, 2]`` (the leader's start, m). With failures
+        (``config.disturbances.failures``) also ``failed`` ``[T, B, N]`` (the followers out
+        after each step) and ``failed_hit`` ``[T, B]`` (a vehicle came into contact with a
+        failed one at that step).
     """
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return _run_episodes(policy, env)
@@ -75,6 +79,9 @@ def _run_episodes(policy, env: FormationEnv) -> dict[str, torch.Tensor]:
         "follower_reward": [],
     }
     terms = {g: {k: [] for k in td[g, "reward_terms"].keys(include_nested=False)} for g in GROUPS}
+    faults = env.config.disturbances.failures > 0
+    if faults:
+        rec["failed"], rec["failed_hit"] = [], []
     for _ in range(env.config.world.max_steps):
         td = policy(td)
         if finished.any():  # a finished env keeps stepping (masked out): keep its actions sane
@@ -87,6 +94,11 @@ def _run_episodes(policy, env: FormationEnv) -> dict[str, torch.Tensor]:
         rec["leader_position"].append(nxt["leader", "position"][:, 0])
         rec["leader_reward"].append(nxt["leader", "reward"][..., 0])
         rec["follower_reward"].append(nxt["followers", "reward"][..., 0])
+        if faults:
+            failed = env.failed[:, 1:].clone()
+            rec["failed"].append(failed)
+            hit = (nxt["followers", "event"][..., 0] == Event.VEHICLE) & failed
+            rec["failed_hit"].append(hit.any(-1))
         for g in GROUPS:
             for k in terms[g]:
                 terms[g][k].append(nxt[g, "reward_terms", k][..., 0])

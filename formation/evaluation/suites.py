@@ -23,6 +23,12 @@ The suites (:data:`SUITES`):
 - ``random-trees``: :meth:`~formation.tree.Formation.random` trees (distances 15 to 40 m,
   bearings beside or behind the parent, slots >= 10 m apart, any depth) of 3, 6, ..., 30
   vehicles, from the seeds 0 to 9.
+- ``failures``: ``paper-5``, ``paper-9`` and ``recursive-27`` on the bank's layouts with one
+  and with two followers failing in every episode (``disturbances.failures``: each stops
+  between 20 and 45 s and stays; its followers re-parent to their nearest surviving ancestor).
+- ``noise-delay``: the four bank formations on the bank's layouts with noisy sensing (every
+  sensed position off by 0.5 m and heading by 0.05 rad, standard deviations) and, separately,
+  with the actions applied one step (0.5 s) late.
 
 A formation that cannot run in its config (it does not fit the map, or its vehicles would start
 in contact) is not evaluated: its row says so under ``"refused"`` (:func:`refusal`), and
@@ -50,6 +56,10 @@ DENSE = {"obstacles.min_obstacles": 12, "obstacles.max_obstacles": 12}
 """Every layout with 12 discs, radii as in training (8 to 20 m)."""
 DENSE_BIG = DENSE | {"obstacles.min_obstacle_radius": 12.0, "obstacles.max_obstacle_radius": 30.0}
 """Every layout with 12 discs of 12 to 30 m."""
+NOISE = {"disturbances.position_noise": 0.5, "disturbances.heading_noise": 0.05}
+"""Gaussian errors on what every vehicle senses: 0.5 m per axis, 0.05 rad."""
+DELAY = {"disturbances.actuation_delay": 1}
+"""Every action applied one step late."""
 RANDOM_SIZES = (3, 6, 9, 12, 15, 18, 21, 24, 27, 30)
 """The sizes of the ``random-trees`` suite; tree ``i`` comes from the seed ``i``."""
 
@@ -103,12 +113,30 @@ def _random_trees() -> list[SuiteEntry]:
     ]
 
 
+def _failures() -> list[SuiteEntry]:
+    return [
+        SuiteEntry(f"{name} {k} failed", Formation.preset(name), {"disturbances.failures": k})
+        for k in (1, 2)
+        for name in PRESET_NAMES[1:]
+    ]
+
+
+def _noise_delay() -> list[SuiteEntry]:
+    return [
+        SuiteEntry(f"{name} {label}", Formation.preset(name), env)
+        for env, label in ((NOISE, "noisy sensing"), (DELAY, "1-step delay"))
+        for name in PRESET_NAMES
+    ]
+
+
 SUITES: dict[str, Callable[[], list[SuiteEntry]]] = {
     "bank": _bank,
     "dense": _dense,
     "chains": _chains,
     "lines": _lines,
     "random-trees": _random_trees,
+    "failures": _failures,
+    "noise-delay": _noise_delay,
 }
 """The named suites (module docstring), each a function building its entries."""
 

@@ -22,8 +22,10 @@ def to_markdown(results: Sequence[Mapping]) -> str:
     Columns: success rate; each end kind (obstacle, route, vehicle, out of map, time limit);
     slot error mean / max / after settling as % of the slot distance (after settling also in m);
     the after-settling error per tree level (% of d); time to target (s); leader path ratio;
-    returns per group.
+    returns per group. Where a row has failures (``disturbances.failures``), a "hit failed"
+    column after "vehicle": the share of episodes in which a vehicle touched a failed one.
     """
+    faults = any("failures" in r for r in results)
     header = [
         "policy",
         "formation",
@@ -32,6 +34,7 @@ def to_markdown(results: Sequence[Mapping]) -> str:
         "obstacle",
         "route",
         "vehicle",
+        *(["hit failed"] if faults else []),
         "out of map",
         "time limit",
         "err mean (% d)",
@@ -61,6 +64,7 @@ def to_markdown(results: Sequence[Mapping]) -> str:
                 _pct(ends["obstacle"], 0),
                 _pct(ends["route"], 0),
                 _pct(ends["vehicle"], 0),
+                *([_pct(r.get("failures", {}).get("hit_failed_rate"), 0)] if faults else []),
                 _pct(ends["out_of_map"], 0),
                 _pct(ends["time_limit"], 0),
                 _pct(overall["mean_rel"]),
