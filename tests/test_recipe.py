@@ -127,7 +127,15 @@ def test_validations_and_snapshots(full_run):
 def test_the_checkpoint_stores_the_grouped_env_config(full_run):
     ckpt = torch.load(full_run / "checkpoint.pt", weights_only=True)
     stored = ckpt["env_config"]
-    assert set(stored) == {"world", "obstacles", "vehicles", "sensing", "rewards", "randomization"}
+    assert set(stored) == {
+        "world",
+        "obstacles",
+        "vehicles",
+        "sensing",
+        "rewards",
+        "randomization",
+        "disturbances",
+    }
     cfg = EnvConfig.from_dict(stored)
     assert cfg.world.max_steps == 25  # +env.config.world.max_steps
     assert cfg.sensing.slot_error_scale == 2.0  # the YAML's
