@@ -40,7 +40,7 @@ env:
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together
-  total_frames: 1088000      # env steps of training
+  total_frames: 640000       # env steps of training: the run's length (same seed, same run on any machine)
   init_random_frames: 6400   # first env steps taken with uniform random actions
   workers: 1                 # env processes (1: the training process steps the env itself); each steps env.num_envs / workers formations
   sync: true                 # with workers > 1: true waits for every worker each iteration (same seed, same run); false learns while they collect
@@ -77,17 +77,17 @@ network:
 exploration:
   sigma_init: 0.5            # Gaussian action noise at the start (actions in [-1, 1])
   sigma_end: 0.05            # noise after annealing
-  annealing_fraction: 0.6    # share of the iterations over which sigma falls linearly
+  annealing_fraction: 0.95   # share of the iterations over which sigma falls linearly
 
 train:
-  time_budget_s: 870.0       # wall-clock limit of the whole run, the report included: training stops early enough for it, s (0: no limit)
+  time_budget_s: 0.0         # optional wall-clock limit of the whole run, the report included: training stops early enough for it, s (0: none; the run ends at total_frames)
 
 eval:
   interval_frames: 64000     # validate the deterministic policy every this many env steps (0: never)
   num_layouts_during_training: 50   # validation layouts (disjoint from the bank) per formation of each validation
   selection_error_weight: 0.1   # validation score = success rate - this * settled slot error / d
   selection_formations: [recipes/formations/train-7.yaml]   # also validated (never evaluated): <run>/best.pt has the best score averaged over these and env.formation
-  average_fraction: 0.77     # the deployed policy: the mean actor weights of the snapshots in this last share of total_frames (before it: the latest; 0: the current weights)
+  average_fraction: 0.6      # the deployed policy: the mean actor weights of the snapshots in this last share of total_frames (before it: the latest; 0: the current weights)
   snapshot_interval_frames: 16000  # a snapshot of the actor weights for that mean every this many env steps
   formations: [paper-3, paper-5, paper-9, recursive-27]   # final report, zero-shot beyond paper-3
   num_layouts: 100           # evaluation bank layouts per formation in the final report

@@ -312,8 +312,8 @@ def test_the_logged_losses(short_runs):
 
 def test_snapshots_set_the_deployed_weights_without_changing_training(short_runs):
     a, current = short_runs["a"], short_runs["current"]
-    # 120 frames, average_fraction 0.77: the window starts at 27.6 frames, all three count
-    assert [s["frames"] for s in a["snapshots"]] == [40, 80, 120]
+    # 120 frames, average_fraction 0.6: the window starts at 48 frames, the last two count
+    assert [s["frames"] for s in a["snapshots"]] == [80, 120]
     assert current["snapshots"] == []
     for g in ("leader", "followers"):
         for k, v in a["actors"][g].items():
