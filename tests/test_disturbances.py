@@ -120,6 +120,36 @@ def test_a_failed_follower_stops_and_stays_its_followers_reparent():
     assert bool((td["followers", "reward"][failed[:, 1:]] == 0).all())
 
 
+def test_a_partial_reset_keeps_the_reparented_slots_of_the_envs_that_go_on():
+    tree = Formation.preset("paper-9")
+    faults = Faults(tree, failures(1), 2, "cpu")
+    every = torch.ones(2, dtype=torch.bool)
+    distance, bearing = tree.distances.expand(2, -1), tree.bearings.expand(2, -1)
+    faults.reset(every, distance, bearing, torch.Generator().manual_seed(0))
+    faults.failed[:, 4] = True  # f4, the parent of f7 and f8
+    faults.step(torch.zeros(2, dtype=torch.long))
+    kept = (faults.parents[0].clone(), faults.distance[0].clone(), faults.bearing[0].clone())
+    assert bool((kept[0] != tree.parent_index).any())
+    faults.reset(torch.tensor([False, True]), distance, bearing, torch.Generator().manual_seed(1))
+    assert faults.parents[0].equal(kept[0])
+    assert faults.distance[0].equal(kept[1]) and faults.bearing[0].equal(kept[2])
+    assert faults.parents[1].equal(tree.parent_index)
+    assert faults.distance[1].equal(tree.distances) and faults.bearing[1].equal(tree.bearings)
+
+
+def test_the_shield_refuses_an_actuation_delay():
+    from formation.control.shield import SafetyShield
+    from formation.evaluation.suites import run_suite
+
+    delayed = EnvConfig().replace(**{"disturbances.actuation_delay": 1})
+    env = FormationEnv("paper-3", num_envs=2, obstacles="bank", config=delayed, seed=0)
+    with pytest.raises(ValueError, match="actuation_delay = 1"):
+        SafetyShield(ClassicalController(env), env)
+    entries = suite("delay")[:1]
+    (row,) = run_suite("classical", entries, num_layouts=1, shield=True)
+    assert "actuation delay" in row["refused"]
+
+
 def test_no_disturbance_draws_nothing_and_the_default_is_unchanged():
     base = FormationEnv("paper-9", num_envs=4, obstacles=None, seed=3)
     off = FormationEnv("paper-9", num_envs=4, obstacles=None, seed=3, config=EnvConfig())
@@ -202,6 +232,12 @@ def test_more_failures_than_followers_or_a_window_past_the_episode_are_refused()
     )
     with pytest.raises(ValueError, match="before the episode's limit"):
         FormationEnv("paper-3", config=late)
+    past = failures(1).replace(**{"world.max_steps": 60})  # 30 s, the window ends at 45 s
+    with pytest.raises(ValueError, match="so that every drawn failure happens"):
+        FormationEnv("paper-3", config=past)
+    at_reset = failures(1).replace(**{"disturbances.failure_earliest_time": 0.0})
+    with pytest.raises(ValueError, match="at least world.dt = 0.5 s"):
+        FormationEnv("paper-3", config=at_reset)
 
 
 def test_evaluation_counts_failures_and_leaves_failed_followers_out_of_the_error():
@@ -216,8 +252,9 @@ def test_evaluation_counts_failures_and_leaves_failed_followers_out_of_the_error
 def test_the_failure_and_noise_suites():
     labels = [e.label for e in suite("failures")]
     assert labels[0] == "paper-5 1 failed" and len(labels) == 6
-    entries = suite("noise-delay")
-    assert {e.env.get("disturbances.actuation_delay") for e in entries} == {None, 1}
+    entries = suite("noise") + suite("delay")
+    assert [e.env.get("disturbances.actuation_delay") for e in entries] == [None] * 4 + [1] * 4
+    assert all(e.env.get("disturbances.position_noise") == 0.5 for e in entries[:4])
     for entry in entries:  # every entry builds its env
         EnvConfig().replace(**entry.env)
 

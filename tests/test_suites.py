@@ -106,7 +106,8 @@ def test_suites_list_what_they_claim():
         "lines",
         "random-trees",
         "failures",
-        "noise-delay",
+        "noise",
+        "delay",
     ]
     presets = ["paper-3", "paper-5", "paper-9", "recursive-27"]
     assert [e.formation for e in suite("bank")] == [Formation.preset(p) for p in presets]

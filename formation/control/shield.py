@@ -105,7 +105,8 @@ class SafetyShield:
 
     Raises:
         TypeError: ``env`` is not a FormationEnv.
-        ValueError: a bad argument, or (when called) a NaN or infinite action from the policy,
+        ValueError: a bad argument, an env with an actuation delay (the shield's prediction
+            applies a candidate at once), or (when called) a NaN or infinite action from the policy,
             which the shield would otherwise replace silently.
     """
 
@@ -121,6 +122,12 @@ class SafetyShield:
     ) -> None:
         if not isinstance(env, FormationEnv):
             raise TypeError(f"the shield needs the FormationEnv it filters for, got {env!r}")
+        if env.config.disturbances.actuation_delay:
+            raise ValueError(
+                "the safety shield predicts each candidate as applied at once, so it cannot "
+                "filter an env with EnvConfig.disturbances.actuation_delay = "
+                f"{env.config.disturbances.actuation_delay}"
+            )
         opts = check_shield_options(
             horizon_steps=horizon_steps,
             leader_turn_angle=leader_turn_angle,

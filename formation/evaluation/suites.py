@@ -26,9 +26,9 @@ The suites (:data:`SUITES`):
 - ``failures``: ``paper-5``, ``paper-9`` and ``recursive-27`` on the bank's layouts with one
   and with two followers failing in every episode (``disturbances.failures``: each stops
   between 20 and 45 s and stays; its followers re-parent to their nearest surviving ancestor).
-- ``noise-delay``: the four bank formations on the bank's layouts with noisy sensing (every
-  sensed position off by 0.5 m and heading by 0.05 rad, standard deviations) and, separately,
-  with the actions applied one step (0.5 s) late.
+- ``noise``: the four bank formations on the bank's layouts with noisy sensing (every sensed
+  position off by 0.5 m and heading by 0.05 rad, standard deviations).
+- ``delay``: the same with every action applied one step (0.5 s) late.
 
 A formation that cannot run in its config (it does not fit the map, or its vehicles would start
 in contact) is not evaluated: its row says so under ``"refused"`` (:func:`refusal`), and
@@ -121,12 +121,12 @@ def _failures() -> list[SuiteEntry]:
     ]
 
 
-def _noise_delay() -> list[SuiteEntry]:
-    return [
-        SuiteEntry(f"{name} {label}", Formation.preset(name), env)
-        for env, label in ((NOISE, "noisy sensing"), (DELAY, "1-step delay"))
-        for name in PRESET_NAMES
-    ]
+def _noise() -> list[SuiteEntry]:
+    return [SuiteEntry(f"{n} noisy sensing", Formation.preset(n), NOISE) for n in PRESET_NAMES]
+
+
+def _delay() -> list[SuiteEntry]:
+    return [SuiteEntry(f"{n} 1-step delay", Formation.preset(n), DELAY) for n in PRESET_NAMES]
 
 
 SUITES: dict[str, Callable[[], list[SuiteEntry]]] = {
@@ -136,7 +136,8 @@ SUITES: dict[str, Callable[[], list[SuiteEntry]]] = {
     "lines": _lines,
     "random-trees": _random_trees,
     "failures": _failures,
-    "noise-delay": _noise_delay,
+    "noise": _noise,
+    "delay": _delay,
 }
 """The named suites (module docstring), each a function building its entries."""
 
@@ -218,6 +219,8 @@ def run_suite(
     for entry in entries:
         changed = config.replace(**entry.env)
         why = refusal(entry.formation, changed)
+        if why is None and shield and changed.disturbances.actuation_delay:
+            why = "the safety shield cannot filter an env with an actuation delay"
         if why is not None:
             shielded = " + shield" if shield else ""
             rows.append(

@@ -68,11 +68,17 @@ class Faults:
         dt, limit = config.world.dt, config.world.max_steps
         self.first_step = math.ceil(d.failure_earliest_time / dt - 1e-9)
         self.last_step = math.floor(d.failure_latest_time / dt + 1e-9)
-        if self.first_step >= limit or self.last_step < self.first_step:
+        if self.first_step < 1:
+            raise ValueError(
+                f"EnvConfig.disturbances.failure_earliest_time = {d.failure_earliest_time} s is "
+                f"before the first step: it must be at least world.dt = {dt} s"
+            )
+        if self.last_step >= limit or self.last_step < self.first_step:
             raise ValueError(
                 f"EnvConfig.disturbances: failures between {d.failure_earliest_time} and "
-                f"{d.failure_latest_time} s need a step of dt = {dt} s in that window before "
-                f"the episode's limit of {limit} steps ({limit * dt} s)"
+                f"{d.failure_latest_time} s need steps of dt = {dt} s in that window, all "
+                f"before the episode's limit of {limit} steps ({limit * dt} s), so that every "
+                f"drawn failure happens"
             )
         self.count, self.depth = d.failures, formation.depth
         self.static_parents = formation.parent_index.to(device)
@@ -104,7 +110,9 @@ class Faults:
         self.parents = torch.where(m, self.static_parents, self.parents)
         self._distance = torch.where(m, distance, self._distance)
         self._bearing = torch.where(m, bearing, self._bearing)
-        self.distance, self.bearing = self._distance, self._bearing
+        # the envs that go on keep their re-parented slots
+        self.distance = torch.where(m, distance, self.distance)
+        self.bearing = torch.where(m, bearing, self.bearing)
         offsets = level_offsets(distance, bearing, self.static_parents, self.depth, 0.0)
         self._offsets = torch.where(m.unsqueeze(-1), offsets, self._offsets)
         k = int(mask.sum())
