@@ -4,8 +4,8 @@
         --suites bank dense random-trees failures --num-layouts 100 --out outputs/robustness
 
 Every checkpoint given is one seed of one recipe: the DDPG rows are their mean (min–max of the
-success beside it). Writes ``<out>/robustness.md`` and ``<out>/robustness.json`` and prints the
-table (formation.evaluation.robustness).
+success beside it). Writes ``<out>/robustness.json`` and ``<out>/robustness.md`` (the table per
+suite, then per formation: formation.evaluation.robustness) and prints the tables.
 """
 
 from __future__ import annotations
@@ -18,7 +18,12 @@ from pathlib import Path
 import torch
 
 from formation.config import EnvConfig
-from formation.evaluation.robustness import ROBUSTNESS_SUITES, robustness_markdown, robustness_rows
+from formation.evaluation.robustness import (
+    ROBUSTNESS_SUITES,
+    formation_markdown,
+    robustness_markdown,
+    robustness_rows,
+)
 from formation.models import load_checkpoint
 
 
@@ -59,10 +64,10 @@ def main() -> None:
             shield=not args.no_shield,
             **kwargs,
         )
-    table = robustness_markdown(rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "robustness.md").write_text(table)
     (args.out / "robustness.json").write_text(json.dumps(rows, indent=1))
+    table = robustness_markdown(rows) + "\n" + formation_markdown(rows)
+    (args.out / "robustness.md").write_text(table)
     print(table)
     print(f"{time.perf_counter() - started:.0f} s")
 

@@ -14,7 +14,13 @@ from collections.abc import Mapping, Sequence
 
 from formation.evaluation.suites import run_suite
 
-__all__ = ["robustness_rows", "summarise", "robustness_markdown", "ROBUSTNESS_SUITES"]
+__all__ = [
+    "robustness_rows",
+    "summarise",
+    "robustness_markdown",
+    "formation_markdown",
+    "ROBUSTNESS_SUITES",
+]
 
 ROBUSTNESS_SUITES = ("bank", "dense", "random-trees", "failures")
 """The suites of the table by default: the bank, clutter, other trees, failing vehicles."""
@@ -70,22 +76,33 @@ def robustness_rows(
         **run_suite_kwargs: passed to :func:`~formation.evaluation.suites.run_suite`.
 
     Returns:
-        ``[{"suite", "policy", "seeds", "summary", "per_seed"}]``: ``summary`` the mean of the
-        seeds' :func:`summarise` values, ``per_seed`` each seed's.
+        ``[{"suite", "policy", "seeds", "summary", "per_seed", "per_formation"}]``: ``summary``
+        the mean of the seeds' :func:`summarise` values, ``per_seed`` each seed's,
+        ``per_formation`` ``[{"formation", "summary", "per_seed"}]`` the same for each of the
+        suite's formations alone.
     """
     out = []
     for name in suites:
         for label, specs in policies.items():
             specs = list(specs) if isinstance(specs, list | tuple) else [specs]
             for shielded in (False, True) if shield else (False,):
-                per_seed = [
-                    summarise(
-                        run_suite(
-                            spec, name, num_layouts=num_layouts, shield=shielded, **run_suite_kwargs
-                        )
+                runs = [
+                    run_suite(
+                        spec, name, num_layouts=num_layouts, shield=shielded, **run_suite_kwargs
                     )
                     for spec in specs
                 ]
+                per_seed = [summarise(rows) for rows in runs]
+                per_formation = []
+                for i, first in enumerate(runs[0]):
+                    each = [summarise([rows[i]]) for rows in runs]
+                    per_formation.append(
+                        {
+                            "formation": first["formation"],
+                            "summary": _average(each),
+                            "per_seed": each,
+                        }
+                    )
                 out.append(
                     {
                         "suite": name,
@@ -93,6 +110,7 @@ def robustness_rows(
                         "seeds": len(specs),
                         "summary": _average(per_seed),
                         "per_seed": per_seed,
+                        "per_formation": per_formation,
                     }
                 )
     return out
@@ -119,10 +137,7 @@ def robustness_markdown(rows: Sequence[Mapping]) -> str:
     lines = [header, "|" + "---|" * 9]
     for r in rows:
         s = r["summary"]
-        success = _pct(s["success"])
-        if r["seeds"] > 1:
-            each = [p["success"] for p in r["per_seed"] if p["success"] is not None]
-            success += f" ({_pct(min(each))}–{_pct(max(each))})"
+        success = _success(s, r["per_seed"])
         levels = ", ".join(f"{100 * v:.1f}" if v is not None else "–" for v in s["levels"].values())
         settled = "–" if s["settled"] is None else f"{100 * s['settled']:.1f}"
         lines.append(
@@ -130,4 +145,34 @@ def robustness_markdown(rows: Sequence[Mapping]) -> str:
             f"{_pct(s['obstacle'])} | {_pct(s['vehicle'])} | {_pct(s['out_of_map'])} | "
             f"{_pct(s['hit_failed'])} | {settled} | {levels} |"
         )
+    return "\n".join(lines) + "\n"
+
+
+def _success(summary: Mapping, per_seed: Sequence[Mapping]) -> str:
+    if not summary["formations"]:
+        return "refused"
+    text = _pct(summary["success"])
+    each = [p["success"] for p in per_seed if p["success"] is not None]
+    if len(each) > 1:
+        text += f" ({_pct(min(each))}–{_pct(max(each))})"
+    return text
+
+
+def formation_markdown(rows: Sequence[Mapping]) -> str:
+    """One line per (suite, formation) of :func:`robustness_rows`, one column per policy: the
+    success (%; with several seeds their min–max) and the settled slot error (% of d)."""
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    cells: dict[tuple[str, str], dict[str, str]] = {}
+    for r in rows:
+        for f in r["per_formation"]:
+            s = f["summary"]
+            text = _success(s, f["per_seed"])
+            if s["settled"] is not None:
+                text += f" · {100 * s['settled']:.1f}"
+            cells.setdefault((r["suite"], f["formation"]), {})[r["policy"]] = text
+    lines = ["| suite | formation | " + " | ".join(policies) + " |"]
+    lines.append("|" + "---|" * (2 + len(policies)))
+    for (suite_name, formation), by_policy in cells.items():
+        row = [by_policy.get(p, "") for p in policies]
+        lines.append(f"| {suite_name} | {formation} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
