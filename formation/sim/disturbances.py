@@ -16,9 +16,10 @@ import torch
 
 from formation.config import EnvConfig
 from formation.sim.formations import level_offsets
+from formation.sim.layouts import INACTIVE
 from formation.tree import Formation
 
-__all__ = ["Faults", "ActuationDelay", "perceived", "ancestor_matrix"]
+__all__ = ["Faults", "ActuationDelay", "perceived", "failed_discs", "ancestor_matrix"]
 
 
 def ancestor_matrix(parent_index: torch.Tensor, depth: int) -> torch.Tensor:
@@ -180,3 +181,25 @@ def perceived(
         noise = torch.randn(heading.shape, generator=generator, device=heading.device)
         heading = heading + d.heading_noise * noise
     return position, heading
+
+
+def failed_discs(
+    obstacles: torch.Tensor,
+    position: torch.Tensor,
+    faults: Faults | None,
+    config: EnvConfig,
+    envs: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The discs the vehicles sense: ``obstacles`` ``(b, M, 3)`` and, with ``faults``, one more
+    disc per vehicle, ``(b, M + n, 3)``: ``(x, y, vehicles.vehicle_radius)`` at a failed
+    vehicle's ``position`` ``(b, n, 2)`` (m, world frame), inactive for the others. So the
+    others sense a failed vehicle as an obstacle (and as a neighbour, as before), and a policy
+    that learned to keep clear of discs keeps clear of it. ``envs``: the indices of the envs
+    ``obstacles`` and ``position`` belong to (default: all)."""
+    if faults is None:
+        return obstacles
+    failed = faults.failed if envs is None else faults.failed[envs]
+    radius = torch.full_like(position[..., :1], config.vehicles.vehicle_radius)
+    inactive = position.new_tensor([INACTIVE, INACTIVE, 0.0])
+    discs = torch.where(failed.unsqueeze(-1), torch.cat((position, radius), -1), inactive)
+    return torch.cat((obstacles, discs), dim=1)

@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 from formation.config import EnvConfig
 from formation.sim.actions import check_actions, controls_of
 from formation.sim.collisions import step_events
-from formation.sim.disturbances import ActuationDelay, Faults, perceived
+from formation.sim.disturbances import ActuationDelay, Faults, failed_discs, perceived
 from formation.sim.dynamics import leader_turn_range, unicycle_step
 from formation.sim.features import observations
 from formation.sim.formations import draw_formations, slot_positions, start_positions
@@ -375,10 +375,9 @@ class FormationEnv(EnvBase):
         with_pairwise: bool = False,
     ) -> Senses:
         offsets = obstacle_offsets(position, obstacles)
-        if self._leader_blind is not None:  # the leader never senses follower-only discs
-            offsets = offsets._replace(
-                distance=offsets.distance.masked_fill(self._leader_blind, math.inf)
-            )
+        if (blind := self._leader_blind) is not None:  # the leader never senses follower-only discs
+            blind = torch.nn.functional.pad(blind, (0, obstacles.shape[1] - blind.shape[-1]))
+            offsets = offsets._replace(distance=offsets.distance.masked_fill(blind, math.inf))
         block, nearest = sense_obstacles(position, heading, obstacles, self.config, offsets)
         with_pairwise = with_pairwise and not use_grid(self.num_vehicles)  # grid: no pairs
         pairwise = pairwise_offsets(position) if with_pairwise else None
@@ -475,10 +474,13 @@ class FormationEnv(EnvBase):
             slot = self.formation_slots(pos, heading, envs)
             slots = (slot, planar_norm(slot - pos[:, 1:]))
         seen_pos, seen_heading, seen_senses, seen_slot = pos, heading, senses, slots[0]
-        if cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0:
+        noisy = cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0
+        if noisy:
             seen_pos, seen_heading = perceived(pos, heading, cfg, self._gen)
-            seen_senses = self._sense(seen_pos, seen_heading, obstacles)
             seen_slot = self.formation_slots(seen_pos, seen_heading, envs)
+        if noisy or self._faults is not None:  # failed vehicles are sensed as discs too
+            seen = failed_discs(obstacles, seen_pos, self._faults, cfg, envs)
+            seen_senses = self._sense(seen_pos, seen_heading, seen)
         leader_obs, follower_obs = observations(
             cfg,
             (seen_pos, seen_heading, speed, turn_rate),
@@ -494,7 +496,5 @@ class FormationEnv(EnvBase):
         return pack(vehicle_event, root_event, terms, (leader_obs, follower_obs), slots, state)
 
     def __repr__(self) -> str:
-        return (
-            f"FormationEnv({self.num_vehicles} vehicles, num_envs={self.num_envs}, "
-            f"device={self.device})"
-        )
+        n, b = self.num_vehicles, self.num_envs
+        return f"FormationEnv({n} vehicles, num_envs={b}, device={self.device})"
