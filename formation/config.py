@@ -333,16 +333,16 @@ class Disturbances:
     """Followers that fail in every episode (distinct, drawn uniformly; the leader never
     fails), each at a time drawn uniformly from [failure_earliest_time,
     failure_latest_time]: it stops where it is and stays there, a vehicle the others must not
-    hit; its actions are ignored and its rewards are zero. Each of its followers re-parents to
+    hit and sense among the discs as well as among their neighbours; its actions are ignored
+    and its rewards are zero. Each of its followers re-parents to
     its nearest surviving ancestor, at the slot it has relative to that ancestor in the
     episode's formation."""
     failure_earliest_time: float = 20.0
     """s after the reset (the settling time of the evaluation's slot error); with failures at
     least one step, ``world.dt``."""
     failure_latest_time: float = 45.0
-    """s after the reset (the leader's straight run to the target takes about 58 s); with
-    failures before the episode's limit, ``world.max_steps * world.dt``, so that every drawn
-    failure happens."""
+    """s after the reset (the leader's straight run takes about 58 s); with failures before
+    the episode's limit, ``world.max_steps * world.dt``, so every drawn failure happens."""
     position_noise: float = 0.0
     """Standard deviation of the Gaussian error on every position a vehicle's observation is
     computed from (its own and the others'), drawn per vehicle and step, m; the physics, the
