@@ -234,6 +234,7 @@ def report(cfg: DictConfig, out: Path, ckpt: Path, state: TrainState, classical,
         render=cfg.eval.render,
         shield=shield_config(cfg),
         classical=classical,
+        suites=list(cfg.eval.suites),
         device=cfg.device,
     )
     if timing is not None:

@@ -93,6 +93,7 @@ eval:
   num_layouts: 100           # evaluation bank layouts per formation in the final report
   compare_classical: true    # add the classical controller's rows to the report
   render: true               # a trajectory plot and an animation per formation
+  suites: []                 # robustness suites the report adds (formation/evaluation/suites.py), e.g. [dense, failures]
 
 shield:                      # a safety filter of the actions at evaluation: never in training (formation/control/shield.py)
   report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows

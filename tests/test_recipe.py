@@ -52,6 +52,7 @@ def full_run(tmp_path_factory):
         "eval.formations=[paper-3,paper-5]",
         "eval.selection_formations=[recipes/formations/train-7.yaml]",
         "eval.average_fraction=1.0",
+        "eval.suites=[delay]",
     )
     return out
 
@@ -99,6 +100,15 @@ def test_a_run_writes_its_report(full_run):
     ]
     report = (full_run / "report.md").read_text()
     assert "Rows `+ shield`" in report
+    # eval.suites: the suites of both policies; the shield refuses the actuation delay
+    assert "## Robustness suites" in report and "| delay | paper-3 1-step delay |" in report
+    robust = json.loads((full_run / "robustness.json").read_text())
+    assert [(r["policy"], r["summary"]["formations"]) for r in robust] == [
+        ("ddpg", 4),
+        ("ddpg + shield", 0),
+        ("classical", 4),
+        ("classical + shield", 0),
+    ]
     assert "(40 to 160 frames; `eval.average_fraction`" in report
 
 
@@ -236,12 +246,19 @@ def _messages(err: BaseException) -> str:
         ("collector.backend=mpi", "collector.backend must be one of"),
         ("collector.ray.adress=auto", "Key 'adress' not in 'RaySection'"),
         ("collector.ray.num_cpus=-1", "collector.ray.num_cpus, num_gpus and memory_mb"),
+        ("eval.suites=[dens]", "eval.suites: unknown suite 'dens'; suites: bank, dense"),
     ],
 )
 def test_a_bad_config_is_named(override, message):
     with pytest.raises(Exception) as info:  # noqa: PT011 - Hydra's, TypeError or ValueError
         recipe.check_config(config(override))
     assert message in _messages(info.value)
+
+
+def test_suites_in_the_report_need_a_run_without_a_time_budget():
+    with pytest.raises(ValueError, match="the budget keeps time for the bank's rows only"):
+        recipe.check_config(config("eval.suites=[dense]", "train.time_budget_s=600"))
+    recipe.check_config(config("eval.suites=[dense, failures]"))
 
 
 def test_sync_workers_split_the_frames_per_batch():

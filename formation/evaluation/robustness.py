@@ -61,7 +61,7 @@ def robustness_rows(
     suites: Sequence[str] = ROBUSTNESS_SUITES,
     *,
     num_layouts: int | None = None,
-    shield: bool = True,
+    shield: bool | Mapping = True,
     **run_suite_kwargs,
 ) -> list[dict]:
     """Every policy on every suite.
@@ -72,7 +72,8 @@ def robustness_rows(
             seeds of one recipe), averaged into one row.
         suites: names of :data:`~formation.evaluation.suites.SUITES`.
         num_layouts: layouts per formation (default the whole bank).
-        shield: also a ``"<label> + shield"`` row behind the safety shield.
+        shield: also a ``"<label> + shield"`` row behind the safety shield (a mapping: its
+            :class:`~formation.control.shield.SafetyShield` options).
         **run_suite_kwargs: passed to :func:`~formation.evaluation.suites.run_suite`.
 
     Returns:
@@ -86,9 +87,10 @@ def robustness_rows(
         for label, specs in policies.items():
             specs = list(specs) if isinstance(specs, list | tuple) else [specs]
             for shielded in (False, True) if shield else (False,):
+                options = (shield if isinstance(shield, Mapping) else True) if shielded else None
                 runs = [
                     run_suite(
-                        spec, name, num_layouts=num_layouts, shield=shielded, **run_suite_kwargs
+                        spec, name, num_layouts=num_layouts, shield=options, **run_suite_kwargs
                     )
                     for spec in specs
                 ]

@@ -19,6 +19,11 @@ import torch  # noqa: E402
 from formation.config import EnvConfig  # noqa: E402
 from formation.evaluation.harness import evaluate  # noqa: E402
 from formation.evaluation.render import animate, plot_trajectories  # noqa: E402
+from formation.evaluation.robustness import (  # noqa: E402
+    formation_markdown,
+    robustness_markdown,
+    robustness_rows,
+)
 from formation.evaluation.rollout import record_episode  # noqa: E402
 from formation.evaluation.tables import to_markdown  # noqa: E402
 from formation.models import load_checkpoint  # noqa: E402
@@ -27,6 +32,7 @@ from formation.sim.rewards import FOLLOWER_TERMS, LEADER_TERMS  # noqa: E402
 __all__ = [
     "write_report",
     "classical_rows",
+    "robustness_section",
     "averaged_policy_sentence",
     "plot_learning_curves",
     "plot_success_curve",
@@ -208,6 +214,7 @@ def write_report(
     render: bool = True,
     shield: Mapping | None = None,
     classical: Sequence[Mapping] = (),
+    suites: Sequence[str] = (),
     device: str = "cpu",
 ) -> Path:
     """Evaluates the checkpoint (and the classical controller) and writes ``out/report.md``.
@@ -225,6 +232,9 @@ def write_report(
         classical: the classical controller's rows to set beside the DDPG rows,
             :func:`classical_rows` of the same formations, layouts, physics and shield (the
             recipe computes them before training, to measure the report's cost), or none.
+        suites: robustness suites (:data:`~formation.evaluation.suites.SUITES`) to add:
+            :func:`robustness_section`, with the classical controller when ``classical`` is
+            given.
         device: the torch device.
 
     Returns:
@@ -311,6 +321,10 @@ def write_report(
             "",
         ]
 
+    if suites:
+        lines += robustness_section(
+            out, str(checkpoint), env_config, suites, num_layouts, shield, bool(classical), device
+        )
     if render:
         lines += ["## One episode per formation (bank layout 0)", ""]
         for name in formations:
@@ -331,3 +345,38 @@ def write_report(
     report = out / "report.md"
     report.write_text("\n".join(lines))
     return report
+
+
+def robustness_section(
+    out: Path,
+    checkpoint: str,
+    env_config: Mapping | None,
+    suites: Sequence[str],
+    num_layouts: int,
+    shield: Mapping | None,
+    with_classical: bool,
+    device: str,
+) -> list[str]:
+    """The report's robustness tables: the checkpoint on every suite of ``suites``, and with
+    ``with_classical`` the classical controller in the same physics (its full leader steering,
+    as in :func:`classical_rows`), alone and behind the shield when ``shield`` holds its
+    options; writes ``out/robustness.json`` and returns the report's lines."""
+    kwargs = {"num_layouts": num_layouts, "shield": shield or False, "device": device}
+    rows = robustness_rows({"ddpg": checkpoint}, suites, config=env_config, **kwargs)
+    if with_classical:
+        config = None if env_config is None else EnvConfig.from_dict(env_config)
+        config = (config or EnvConfig()).full_leader_steering()
+        with torch.random.fork_rng(devices=[]):
+            rows += robustness_rows({"classical": "classical"}, suites, config=config, **kwargs)
+    (out / "robustness.json").write_text(json.dumps(rows, indent=1))
+    return [
+        "## Robustness suites (deterministic policy)",
+        "",
+        f"Suites {', '.join(suites)} (`formation.evaluation.suites`), {num_layouts} layouts per "
+        "formation; per suite, the mean over its formations:",
+        "",
+        robustness_markdown(rows),
+        "Per formation: success (%), then the settled slot error (% of d):",
+        "",
+        formation_markdown(rows),
+    ]

@@ -16,6 +16,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from formation.config import EnvConfig
 from formation.control.shield import check_shield_options
+from formation.evaluation.suites import SUITES
 from formation.models import GROUPS
 from formation.training.collectors import CollectorOptions, RayOptions
 from formation.tree import as_formation
@@ -127,6 +128,7 @@ class EvalSection:
     num_layouts: int = MISSING
     compare_classical: bool = MISSING
     render: bool = MISSING
+    suites: list[str] = MISSING
 
 
 @dataclass
@@ -259,6 +261,7 @@ def check_config(cfg: DictConfig) -> None:
                 f"got {cfg.loss.preactivation_weight[g]}"
             )
     env_config(cfg)
+    _check_suites(cfg)
     training = as_formation(cfg.env.formation)
     evaluated = [as_formation(name) for name in cfg.eval.formations]
     for name in cfg.eval.selection_formations:
@@ -268,6 +271,17 @@ def check_config(cfg: DictConfig) -> None:
                 f"eval.selection_formations: {name!r} is the training formation or one of "
                 "eval.formations; model selection must use other formations"
             )
+
+
+def _check_suites(cfg: DictConfig) -> None:
+    for name in cfg.eval.suites:
+        if name not in SUITES:
+            raise ValueError(f"eval.suites: unknown suite {name!r}; suites: {', '.join(SUITES)}")
+    if cfg.eval.suites and cfg.train.time_budget_s > 0:
+        raise ValueError(
+            "eval.suites with train.time_budget_s: the budget keeps time for the bank's rows "
+            "only, so the suites would run past it; set one of them"
+        )
 
 
 def _check_collector(cfg: DictConfig) -> None:
