@@ -99,3 +99,30 @@ def test_slot_error_sources_floor_counts_a_slot_inside_a_disc():
     assert runs["open"]["floor_rel"] == 0.0
     assert 0.0 < runs["disc"]["floor_rel"] < runs["disc"]["settled_rel"]
     assert runs["disc"]["settled_rel"] == pytest.approx(runs["open"]["settled_rel"], rel=1e-6)
+
+
+def test_robustness_table_env_overrides_reach_every_policy(tmp_path, monkeypatch, tiny_checkpoint):
+    from formation import EnvConfig
+
+    table = _load("robustness_table")
+    ckpt = tiny_checkpoint(env_config=EnvConfig().replace(max_obstacles=12))
+    seen = {}
+
+    def rows(policies, suites, **kwargs):
+        (label,) = policies
+        seen[label] = kwargs.get("config")
+        return []
+
+    monkeypatch.setattr(table, "robustness_rows", rows)
+    monkeypatch.setattr(table, "robustness_markdown", lambda rows: "")
+    monkeypatch.setattr(table, "formation_markdown", lambda rows: "")
+    args = [str(ckpt), "--suites", "bank", "--out", str(tmp_path)]
+    table.main(args)  # each checkpoint in its own physics; the classical controller in the first's
+    assert seen["ddpg (1 seeds)"] is None
+    assert seen["classical"].obstacles.max_obstacles == 12
+    table.main([*args, "--env", "obstacles.max_obstacles=8"])
+    ddpg, classical = seen["ddpg (1 seeds)"], seen["classical"]
+    assert ddpg.obstacles.max_obstacles == classical.obstacles.max_obstacles == 8
+    assert classical == ddpg.full_leader_steering()
+    with pytest.raises(TypeError, match="obstacles.max_obstacle"):
+        table.main([*args, "--env", "obstacles.max_obstacle=8"])

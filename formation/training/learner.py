@@ -198,6 +198,7 @@ class GroupLearner:
         for _ in range(self.updates_per_batch):
             values = self.gradient_step(self.buffer.sample())
         # the last step's losses, read once (each read is a host sync on a GPU)
+        values = values.detach()
         row[f"loss/{group}/actor"] = float(values["loss_actor"])
         row[f"loss/{group}/preactivation"] = float(values["loss_preactivation"])
         if "loss_teacher" in values:
