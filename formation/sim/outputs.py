@@ -61,8 +61,9 @@ def pack(vehicle_event, root_event, terms, observations, slots, state) -> Tensor
         if is_step:
             entries["reward"] = sum(terms[group].values())
         shape = torch.Size([b, obs.shape[1]])
-        entries["reward_terms"] = TensorDict(terms[group], batch_size=shape)
-        out[group] = TensorDict(entries, batch_size=shape)
+        # built on the device: the outer TensorDict would otherwise move each group there again
+        entries["reward_terms"] = TensorDict(terms[group], batch_size=shape, device=pos.device)
+        out[group] = TensorDict(entries, batch_size=shape, device=pos.device)
     out["event"] = root_event.view(b, 1)
     out["step_count"] = step_count.view(b, 1)
     out["done"] = root_done
