@@ -147,7 +147,7 @@ def test_the_shield_refuses_an_actuation_delay():
         SafetyShield(ClassicalController(env), env)
     entries = suite("delay")[:1]
     (row,) = run_suite("classical", entries, num_layouts=1, shield=True)
-    assert "actuation delay" in row["refused"]
+    assert "actuation_delay = 1" in row["refused"]
 
 
 def test_a_failed_vehicle_is_sensed_as_a_disc():

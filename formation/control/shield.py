@@ -27,7 +27,7 @@ from collections.abc import Mapping
 import torch
 from tensordict import TensorDictBase
 
-from formation.config import Vehicles
+from formation.config import EnvConfig, Vehicles
 from formation.sim.dynamics import unicycle_step
 from formation.sim.env import FormationEnv
 from formation.sim.geometry import (
@@ -36,7 +36,7 @@ from formation.sim.geometry import (
     segment_point_distance_sq,
 )
 
-__all__ = ["SafetyShield", "check_shield_options", "shielded"]
+__all__ = ["SafetyShield", "check_shield_options", "shield_refusal", "shielded"]
 
 
 def check_shield_options(
@@ -86,6 +86,18 @@ def speed_limits(vehicles: Vehicles, n: int, device=None) -> tuple[torch.Tensor,
     return v_min, v_max
 
 
+def shield_refusal(config: EnvConfig) -> str | None:
+    """Why the shield cannot filter an env of ``config``, or None: it predicts each candidate
+    action as applied at once, which an actuation delay breaks."""
+    if config.disturbances.actuation_delay:
+        return (
+            "the safety shield predicts each candidate as applied at once, so it cannot filter "
+            f"an env with EnvConfig.disturbances.actuation_delay = "
+            f"{config.disturbances.actuation_delay}"
+        )
+    return None
+
+
 class SafetyShield:
     """Wraps a policy ``td -> td`` of a :class:`~formation.sim.env.FormationEnv` so that its actions
     pass the shield described in the module docstring.
@@ -122,12 +134,8 @@ class SafetyShield:
     ) -> None:
         if not isinstance(env, FormationEnv):
             raise TypeError(f"the shield needs the FormationEnv it filters for, got {env!r}")
-        if env.config.disturbances.actuation_delay:
-            raise ValueError(
-                "the safety shield predicts each candidate as applied at once, so it cannot "
-                "filter an env with EnvConfig.disturbances.actuation_delay = "
-                f"{env.config.disturbances.actuation_delay}"
-            )
+        if (why := shield_refusal(env.config)) is not None:
+            raise ValueError(why)
         opts = check_shield_options(
             horizon_steps=horizon_steps,
             leader_turn_angle=leader_turn_angle,

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from formation.config import EnvConfig
+from formation.control.shield import shield_refusal
 from formation.evaluation.harness import evaluate
 from formation.evaluation.policies import policy_label, spec_env_config
 from formation.evaluation.tables import to_markdown
@@ -219,8 +220,8 @@ def run_suite(
     for entry in entries:
         changed = config.replace(**entry.env)
         why = refusal(entry.formation, changed)
-        if why is None and shield and changed.disturbances.actuation_delay:
-            why = "the safety shield cannot filter an env with an actuation delay"
+        if why is None and shield:
+            why = shield_refusal(changed)
         if why is not None:
             shielded = " + shield" if shield else ""
             rows.append(

@@ -376,7 +376,8 @@ class FormationEnv(EnvBase):
     ) -> Senses:
         offsets = obstacle_offsets(position, obstacles)
         if (blind := self._leader_blind) is not None:  # the leader never senses follower-only discs
-            blind = torch.nn.functional.pad(blind, (0, obstacles.shape[1] - blind.shape[-1]))
+            if (extra := obstacles.shape[1] - blind.shape[-1]) > 0:  # failed vehicles' discs
+                blind = torch.nn.functional.pad(blind, (0, extra))
             offsets = offsets._replace(distance=offsets.distance.masked_fill(blind, math.inf))
         block, nearest = sense_obstacles(position, heading, obstacles, self.config, offsets)
         with_pairwise = with_pairwise and not use_grid(self.num_vehicles)  # grid: no pairs
@@ -474,8 +475,7 @@ class FormationEnv(EnvBase):
             slot = self.formation_slots(pos, heading, envs)
             slots = (slot, planar_norm(slot - pos[:, 1:]))
         seen_pos, seen_heading, seen_senses, seen_slot = pos, heading, senses, slots[0]
-        noisy = cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0
-        if noisy:
+        if noisy := (cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0):
             seen_pos, seen_heading = perceived(pos, heading, cfg, self._gen)
             seen_slot = self.formation_slots(seen_pos, seen_heading, envs)
         if noisy or self._faults is not None:  # failed vehicles are sensed as discs too
