@@ -83,6 +83,11 @@ def test_no_source_file_over_500_lines():
         assert lines <= 500, f"{path.relative_to(ROOT)} has {lines} lines"
 
 
+def test_the_readme_is_a_front_page():
+    lines = len((ROOT / "README.md").read_text(encoding="utf-8").splitlines())
+    assert lines <= 120, f"README.md has {lines} lines: keep the front page within 120"
+
+
 def test_nothing_cites_a_file_outside_the_repository():
     outside = "SPEC" + ".md"
     for path in ROOT.rglob("*"):
