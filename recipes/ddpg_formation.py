@@ -214,6 +214,7 @@ def train_loop(cfg: DictConfig, out: Path, env, explore, learners, state, budget
         logger=make_logger(cfg, out),
         progress=progress,
         make_collector=collection(cfg, env, explore),
+        parallel_groups=torch.get_num_threads() > 1,  # threads=1: one core, one thread
     )
     if progress is not None:
         progress.close()

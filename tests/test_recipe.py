@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import warnings
 
 import pytest
@@ -291,9 +292,10 @@ def test_the_recipe_builds_what_its_config_says():
 # ----------------------------------------------------------------------------- short runs
 @pytest.fixture(scope="module")
 def short_runs(tmp_path_factory):
-    """In this process: SHORT twice, with another seed, with no pre-tanh penalty, and without
-    the weight average (average_fraction=0)."""
+    """In this process: SHORT twice, with another seed, with no pre-tanh penalty, without
+    the weight average (average_fraction=0), and on two threads (the groups side by side)."""
     root = tmp_path_factory.mktemp("short")
+    one_thread = [o for o in SHORT if o != "threads=1"]
     variants = {
         "a": [],
         "again": [],
@@ -301,7 +303,9 @@ def short_runs(tmp_path_factory):
         "plain": ["loss.preactivation_weight.leader=0", "loss.preactivation_weight.followers=0"],
         "current": ["eval.average_fraction=0"],
     }
-    return {name: run_here(root / name, *SHORT, *extra) for name, extra in variants.items()}
+    runs = {name: run_here(root / name, *SHORT, *extra) for name, extra in variants.items()}
+    runs["two threads"] = run_here(root / "two", *one_thread, "threads=2")
+    return runs
 
 
 def test_the_same_seed_trains_the_same(short_runs):
@@ -312,6 +316,63 @@ def test_the_same_seed_trains_the_same(short_runs):
             assert torch.equal(v, again["losses"][g][k]), k
     assert any(losses(a["history"]))  # losses were logged at all
     assert losses(other["history"]) != losses(a["history"])
+
+
+def test_two_threads_train_the_groups_side_by_side_to_the_same_run(short_runs):
+    """threads=2 runs the leader's and the followers' gradient steps in two threads
+    (formation.training.learner.update_groups); every weight and logged value is that of the
+    one-thread run, bit for bit."""
+    a, two = short_runs["a"], short_runs["two threads"]
+    assert untimed(a["history"]) == untimed(two["history"])
+    for part in ("losses", "actors"):
+        for g in ("leader", "followers"):
+            assert a[part][g].keys() == two[part][g].keys()
+            for k, v in a[part][g].items():
+                assert torch.equal(v, two[part][g][k]), (part, g, k)
+
+
+def test_update_groups_on_threads_learns_as_one_after_the_other():
+    """update_groups with a pool: each group's steps run on a pool thread, the weights and
+    scalars are those of the groups one after the other, and the exploration type (which each
+    loss sets and restores) is as before."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from torchrl.envs.utils import exploration_type
+
+    from formation.models import GROUPS
+    from formation.training.learner import update_groups
+
+    def built():
+        torch.manual_seed(0)
+        env, learners, explore = recipe.build(config(*SHORT))
+        with torch.no_grad():
+            batch = env.rollout(10, explore, break_when_any_done=False)
+        return learners, batch
+
+    (one, batch), (two, _) = built(), built()
+    update_groups(one, batch, learn=False)
+    update_groups(two, batch, learn=False)
+    threads = {}
+    for g in GROUPS:
+        learn = two[g].learn
+
+        def record(samples, g=g, learn=learn):
+            threads[g] = threading.current_thread().name
+            return learn(samples)
+
+        two[g].learn = record
+    before = exploration_type()
+    torch.manual_seed(1)
+    rows_one = update_groups(one, batch)
+    with ThreadPoolExecutor(2, thread_name_prefix="pool") as pool:
+        torch.manual_seed(1)
+        rows_two = update_groups(two, batch, pool=pool)
+    assert exploration_type() == before
+    assert all(name.startswith("pool") for name in threads.values()) and len(threads) == 2
+    assert rows_one == rows_two and any(k.startswith("loss/leader") for k in rows_one)
+    for g in GROUPS:
+        for k, v in one[g].loss.state_dict().items():
+            assert torch.equal(v, two[g].loss.state_dict()[k]), (g, k)
 
 
 def test_the_logged_losses(short_runs):

@@ -6,20 +6,21 @@ each has one actor and one critic shared by all its vehicles, acting on local ob
 (``formation.models.make_actor``), so the follower policy learned on one formation drives
 formations of any size. :func:`make_training_env` builds the env they train in,
 :func:`make_learners` the learners and the exploration policy the collector runs, and
-:meth:`GroupLearner.update` takes one iteration's gradient steps of a group.
+:func:`update_groups` takes one iteration's gradient steps of both.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.envs import RewardSum, TransformedEnv
-from torchrl.modules import AdditiveGaussianModule
+from torchrl.envs import ExplorationType, RewardSum, TransformedEnv, set_exploration_type
+from torchrl.modules import AdditiveGaussianModule, set_recurrent_mode
 from torchrl.objectives import ValueEstimators
 
 from formation.config import EnvConfig
@@ -30,6 +31,7 @@ from formation.training.teacher import TEACHER_KEY, ClassicalFollowerLabels
 
 __all__ = [
     "GroupLearner",
+    "update_groups",
     "make_training_env",
     "make_learners",
     "make_exploration",
@@ -182,31 +184,43 @@ class GroupLearner:
         self.updater.step()
         return values
 
-    def update(self, batch: TensorDictBase, learn: bool = True) -> dict[str, float]:
-        """Stores ``batch`` (one iteration's collection) and, with ``learn``, takes
-        ``updates_per_batch`` gradient steps and anneals the noise.
+    def store(self, batch: TensorDictBase) -> None:
+        """Adds ``batch`` (one iteration's collection) to this group's replay buffer."""
+        self.buffer.extend(group_batch(batch, self.group, self.teacher))
+
+    def draw(self) -> list[TensorDictBase]:
+        """The samples of one iteration's gradient steps, ``updates_per_batch`` batches drawn
+        from the replay buffer now (with its generator: torch's global one)."""
+        return [self.buffer.sample() for _ in range(self.updates_per_batch)]
+
+    def learn(self, samples: Sequence[TensorDictBase]) -> dict[str, float]:
+        """One gradient step per sample, then the noise's annealing step.
 
         Returns:
             The scalars to log: the last step's losses (``loss/<group>/...``) and the noise's
-            sigma (``train/<group>/sigma``); none without ``learn``.
+            sigma (``train/<group>/sigma``).
         """
         group = self.group
-        self.buffer.extend(group_batch(batch, group, self.teacher))
-        if not learn:
-            return {}
-        row = {}
-        for _ in range(self.updates_per_batch):
-            values = self.gradient_step(self.buffer.sample())
+        for sample in samples:
+            values = self.gradient_step(sample)
         # the last step's losses, read once (each read is a host sync on a GPU)
         values = values.detach()
-        row[f"loss/{group}/actor"] = float(values["loss_actor"])
-        row[f"loss/{group}/preactivation"] = float(values["loss_preactivation"])
+        row = {
+            f"loss/{group}/actor": float(values["loss_actor"]),
+            f"loss/{group}/preactivation": float(values["loss_preactivation"]),
+        }
         if "loss_teacher" in values:
             row[f"loss/{group}/teacher"] = float(values["loss_teacher"])
         row[f"loss/{group}/value"] = float(values["loss_value"])
         self.noise.step(1)
         row[f"train/{group}/sigma"] = float(self.noise.sigma)
         return row
+
+    def update(self, batch: TensorDictBase, learn: bool = True) -> dict[str, float]:
+        """:meth:`store` ``batch`` and, with ``learn``, :meth:`learn` from :meth:`draw`'s
+        samples: one group's iteration on its own (:func:`update_groups` runs both)."""
+        self.store(batch)
+        return self.learn(self.draw()) if learn else {}
 
     def state_dict(self) -> dict:
         """What a resume restores: the loss (networks and targets), optimisers, noise."""
@@ -224,6 +238,41 @@ class GroupLearner:
             for group in opt.param_groups:  # an older checkpoint may name another kernel
                 group["fused"] = True
         self.noise.sigma.copy_(state["sigma"])
+
+
+def update_groups(
+    learners: Mapping[str, GroupLearner],
+    batch: TensorDictBase,
+    learn: bool = True,
+    pool: Executor | None = None,
+) -> dict[str, float]:
+    """One iteration of both groups: store ``batch`` in each replay buffer and, with ``learn``,
+    take each group's gradient steps.
+
+    Every sample is drawn first, in the main thread, the leader's then the followers' (the
+    order of one group after the other), so torch's generator is consumed the same way whether
+    the groups then learn one after the other (``pool`` None) or side by side on ``pool``'s
+    threads (the groups share no tensor: the same weights bit for bit, faster where the
+    machine has a core for each).
+
+    Returns:
+        Both groups' scalars to log (:meth:`GroupLearner.learn`); none without ``learn``.
+    """
+    for g in GROUPS:
+        learners[g].store(batch)
+    if not learn:
+        return {}
+    samples = {g: learners[g].draw() for g in GROUPS}
+    if pool is None:
+        rows = [learners[g].learn(samples[g]) for g in GROUPS]
+    else:
+        # Each loss sets the process-wide exploration type and recurrent mode on entry and
+        # restores them on exit; holding both here keeps two threads' restores from leaving
+        # them changed.
+        with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(True):
+            futures = [pool.submit(learners[g].learn, samples[g]) for g in GROUPS]
+            rows = [f.result() for f in futures]
+    return {k: v for row in rows for k, v in row.items()}
 
 
 def make_learners(

@@ -9,8 +9,10 @@ that picks ``best.pt``.
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +29,7 @@ from formation.sim.events import Event
 from formation.training.budget import RunBudget
 from formation.training.checkpointing import TrainState, continue_collection
 from formation.training.collectors import update_weights
-from formation.training.learner import GroupLearner
+from formation.training.learner import GroupLearner, update_groups
 
 __all__ = ["Schedule", "train", "validate", "episode_scalars"]
 
@@ -57,6 +59,17 @@ class Schedule:
     snapshot_interval_frames: int
     average_fraction: float
     checkpoint_interval_frames: int
+
+
+@contextlib.contextmanager
+def _group_threads(parallel: bool) -> Iterator[ThreadPoolExecutor | None]:
+    """A thread per agent group for :func:`~formation.training.learner.update_groups` (None:
+    the groups learn one after the other in this thread)."""
+    if not parallel:
+        yield None
+        return
+    with ThreadPoolExecutor(len(GROUPS), thread_name_prefix="group-learner") as pool:
+        yield pool
 
 
 def _next(frames: int, every: int) -> int | None:
@@ -151,6 +164,7 @@ def train(
     logger=None,
     progress=None,
     make_collector: Callable[..., BaseCollector] | None = None,
+    parallel_groups: bool = False,
 ) -> dict:
     """Trains until ``schedule.total_frames`` or until ``budget`` is exhausted.
 
@@ -205,57 +219,57 @@ def train(
     t_updates, n_updates = 0.0, 0  # this process's gradient steps
     t_validation = 0.0  # the last validation's seconds
     mark = time.perf_counter()  # an iteration's usual work (collection, updates) since here
-    for batch in collector:
-        state.iteration += 1
-        state.frames += batch.numel()
-        row = {"frames": state.frames, "iteration": state.iteration, **episode_scalars(batch)}
+    with _group_threads(parallel_groups) as pool:
+        for batch in collector:
+            state.iteration += 1
+            state.frames += batch.numel()
+            row = {"frames": state.frames, "iteration": state.iteration, **episode_scalars(batch)}
 
-        t0 = time.perf_counter()
-        learn = state.frames >= every.init_random_frames
-        for g in GROUPS:
-            row.update(learners[g].update(batch, learn=learn))
-            n_updates += learners[g].updates_per_batch if learn else 0
-        t_updates += time.perf_counter() - t0
-        update_weights(collector, explore)
-        if learn:  # an iteration with gradient steps
-            budget.iteration(time.perf_counter() - mark)
-        state.train_time_s = time.perf_counter() - start
-        row["time_s"] = state.train_time_s
-
-        if next_snapshot is not None and state.frames >= next_snapshot:
-            next_snapshot += every.snapshot_interval_frames
-            state.add_snapshot(learners, every.total_frames, every.average_fraction)
-        if next_eval is not None and state.frames >= next_eval:
-            next_eval += every.eval_interval_frames
             t0 = time.perf_counter()
-            result = validation(state.deployed(learners))
-            t_validation = time.perf_counter() - t0
-            state.evals.append({"frames": state.frames, "time_s": state.train_time_s, **result})
-            row["eval/success"] = result["success"]
-            row["eval/settled_error"] = result["settled_error"]
-            if result["score"] >= max(e["score"] for e in state.evals):
-                save("best.pt", collector)
-        state.history.append(row)
-        if logger is not None:
-            for key, value in row.items():
-                if key not in ("frames", "iteration"):
-                    logger.log_scalar(key, value, step=state.frames)
-        if progress is not None:
-            progress.update(batch.numel())
-            progress.set_postfix(
-                ret=f"{row.get('train/leader/return', float('nan')):.1f}",
-                succ=f"{row.get('train/success', float('nan')):.2f}",
-                eval=f"{state.evals[-1]['success']:.2f}" if state.evals else "-",
+            learn = state.frames >= every.init_random_frames
+            row.update(update_groups(learners, batch, learn=learn, pool=pool))
+            n_updates += sum(learners[g].updates_per_batch for g in GROUPS) if learn else 0
+            t_updates += time.perf_counter() - t0
+            update_weights(collector, explore)
+            if learn:  # an iteration with gradient steps
+                budget.iteration(time.perf_counter() - mark)
+            state.train_time_s = time.perf_counter() - start
+            row["time_s"] = state.train_time_s
+
+            if next_snapshot is not None and state.frames >= next_snapshot:
+                next_snapshot += every.snapshot_interval_frames
+                state.add_snapshot(learners, every.total_frames, every.average_fraction)
+            if next_eval is not None and state.frames >= next_eval:
+                next_eval += every.eval_interval_frames
+                t0 = time.perf_counter()
+                result = validation(state.deployed(learners))
+                t_validation = time.perf_counter() - t0
+                state.evals.append({"frames": state.frames, "time_s": state.train_time_s, **result})
+                row["eval/success"] = result["success"]
+                row["eval/settled_error"] = result["settled_error"]
+                if result["score"] >= max(e["score"] for e in state.evals):
+                    save("best.pt", collector)
+            state.history.append(row)
+            if logger is not None:
+                for key, value in row.items():
+                    if key not in ("frames", "iteration"):
+                        logger.log_scalar(key, value, step=state.frames)
+            if progress is not None:
+                progress.update(batch.numel())
+                progress.set_postfix(
+                    ret=f"{row.get('train/leader/return', float('nan')):.1f}",
+                    succ=f"{row.get('train/success', float('nan')):.2f}",
+                    eval=f"{state.evals[-1]['success']:.2f}" if state.evals else "-",
+                )
+            if next_ckpt is not None and state.frames >= next_ckpt:
+                next_ckpt += every.checkpoint_interval_frames
+                save("checkpoint.pt", collector)
+            validates_next = next_eval is not None and (
+                state.frames + every.frames_per_batch >= next_eval
             )
-        if next_ckpt is not None and state.frames >= next_ckpt:
-            next_ckpt += every.checkpoint_interval_frames
-            save("checkpoint.pt", collector)
-        validates_next = next_eval is not None and (
-            state.frames + every.frames_per_batch >= next_eval
-        )
-        if budget.exhausted(t_validation if validates_next else 0.0):
-            break
-        mark = time.perf_counter()
+            if budget.exhausted(t_validation if validates_next else 0.0):
+                break
+            mark = time.perf_counter()
     collector.shutdown()
     return {
         "train_time_s": state.train_time_s,
