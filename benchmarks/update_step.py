@@ -14,7 +14,10 @@ median over ``--rounds`` blocks of ``--block`` updates of both groups, in ms per
 group. The soft target update alone is also timed both ways, TorchRL's ``SoftUpdate`` (a few
 Python calls per tensor) against the recipe's
 :class:`~formation.training.losses.ForeachSoftUpdate` (one fused ``lerp``), in ms per step of
-one group. Not a test; run it alone.
+one group. And an iteration's gradient steps of both groups as the recipe's loop takes them
+(:func:`~formation.training.learner.update_groups` on the rollout's batch), the groups one after
+the other against side by side on two threads (what the recipe does with two or more torch
+threads), in alternating blocks: ms per iteration. Not a test; run it alone.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import json
 import platform
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -32,6 +36,7 @@ from hydra import compose, initialize_config_dir
 from torchrl.objectives import SoftUpdate
 
 from formation.models import GROUPS
+from formation.training.learner import update_groups
 from formation.training.losses import ForeachSoftUpdate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,12 +96,23 @@ def main(argv: list[str] | None = None) -> int:
                 for updater in updaters:
                     updater.step()
             soft_times[kind].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
+    iteration = {"one_after_the_other": [], "side_by_side": []}
+    with ThreadPoolExecutor(len(GROUPS)) as pool:
+        for _ in range(args.rounds):
+            for kind, executor in (("one_after_the_other", None), ("side_by_side", pool)):
+                t0 = time.perf_counter()
+                update_groups(learners, rollout, pool=executor)
+                iteration[kind].append((time.perf_counter() - t0) * 1e3)
     result = {
         "ms_per_group_update": round(statistics.median(times), 2),
         "min_ms_per_group_update": round(min(times), 2),
         "ms_per_group_soft_update": {
             kind.__name__: round(statistics.median(t), 3) for kind, t in soft_times.items()
         },
+        "ms_per_iteration_updates": {
+            k: round(statistics.median(v), 1) for k, v in iteration.items()
+        },
+        "updates_per_group_and_iteration": cfg.optim.updates_per_batch,
         "batch_size": cfg.buffer.batch_size,
         "num_cells": cfg.network.num_cells,
         "threads": torch.get_num_threads(),

@@ -126,3 +126,24 @@ def test_robustness_table_env_overrides_reach_every_policy(tmp_path, monkeypatch
     assert classical == ddpg.full_leader_steering()
     with pytest.raises(TypeError, match="obstacles.max_obstacle"):
         table.main([*args, "--env", "obstacles.max_obstacle=8"])
+
+
+def test_update_step_times_both_groups_one_after_the_other_and_side_by_side(capsys):
+    import json
+
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        _load("update_step").main(
+            ["--rounds", "2", "--block", "1", "--steps", "3", "--threads", "1"]
+            + ["env.num_envs=4", "network.num_cells=16", "buffer.batch_size=16"]
+            + ["optim.updates_per_batch=2"]
+        )
+    finally:
+        torch.set_num_threads(threads)
+    result = json.loads(capsys.readouterr().out)
+    iteration = result["ms_per_iteration_updates"]
+    assert set(iteration) == {"one_after_the_other", "side_by_side"}
+    assert all(ms > 0 for ms in iteration.values())
+    assert result["updates_per_group_and_iteration"] == 2 and result["num_cells"] == 16

@@ -249,11 +249,12 @@ def update_groups(
     """One iteration of both groups: store ``batch`` in each replay buffer and, with ``learn``,
     take each group's gradient steps.
 
-    Every sample is drawn first, in the main thread, the leader's then the followers' (the
-    order of one group after the other), so torch's generator is consumed the same way whether
-    the groups then learn one after the other (``pool`` None) or side by side on ``pool``'s
-    threads (the groups share no tensor: the same weights bit for bit, faster where the
-    machine has a core for each).
+    Every sample is drawn in the calling thread, the leader's then the followers' (the order
+    of one group after the other), so torch's generator is consumed the same way whether the
+    groups then learn one after the other (``pool`` None) or side by side on ``pool``'s threads
+    (the leader's steps start while the followers' samples are drawn). The groups share no
+    tensor and the steps draw nothing: the same weights bit for bit, faster where the machine
+    has a core for each.
 
     Returns:
         Both groups' scalars to log (:meth:`GroupLearner.learn`); none without ``learn``.
@@ -262,15 +263,14 @@ def update_groups(
         learners[g].store(batch)
     if not learn:
         return {}
-    samples = {g: learners[g].draw() for g in GROUPS}
     if pool is None:
-        rows = [learners[g].learn(samples[g]) for g in GROUPS]
+        rows = [learners[g].learn(learners[g].draw()) for g in GROUPS]
     else:
         # Each loss sets the process-wide exploration type and recurrent mode on entry and
         # restores them on exit; holding both here keeps two threads' restores from leaving
         # them changed.
         with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(True):
-            futures = [pool.submit(learners[g].learn, samples[g]) for g in GROUPS]
+            futures = [pool.submit(learners[g].learn, learners[g].draw()) for g in GROUPS]
             rows = [f.result() for f in futures]
     return {k: v for row in rows for k, v in row.items()}
 
