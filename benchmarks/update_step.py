@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                     updater.step()
             soft_times[kind].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
     iteration = {"one_after_the_other": [], "side_by_side": []}
-    with ThreadPoolExecutor(len(GROUPS)) as pool:
+    with ThreadPoolExecutor(len(GROUPS), initializer=torch.set_num_threads, initargs=(1,)) as pool:
         for _ in range(args.rounds):
             for kind, executor in (("one_after_the_other", None), ("side_by_side", pool)):
                 t0 = time.perf_counter()

@@ -64,11 +64,14 @@ class Schedule:
 @contextlib.contextmanager
 def _group_threads(parallel: bool) -> Iterator[ThreadPoolExecutor | None]:
     """A thread per agent group for :func:`~formation.training.learner.update_groups` (None:
-    the groups learn one after the other in this thread)."""
+    the groups learn one after the other in this thread). Each runs its operations on one
+    intra-op thread: the two groups already keep two cores busy."""
     if not parallel:
         yield None
         return
-    with ThreadPoolExecutor(len(GROUPS), thread_name_prefix="group-learner") as pool:
+    with ThreadPoolExecutor(
+        len(GROUPS), "group-learner", initializer=torch.set_num_threads, initargs=(1,)
+    ) as pool:
         yield pool
 
 
