@@ -11,8 +11,8 @@ clipped fused Adam step for the actor and one for the critic, the soft target up
 The learners are built as the recipe builds them (``recipes/ddpg_formation.py``'s ``build``),
 their buffers filled with ``--steps`` env steps of the untrained policy; each number is the
 median over ``--rounds`` blocks of ``--block`` updates of both groups, in ms per update of one
-group. The soft target update alone is also timed both ways, TorchRL's ``SoftUpdate`` (a few
-Python calls per tensor) against the recipe's
+group (and of each group alone). The soft target update alone is also timed both ways,
+TorchRL's ``SoftUpdate`` (a few Python calls per tensor) against the recipe's
 :class:`~formation.training.losses.ForeachSoftUpdate` (one fused ``lerp``), in ms per step of
 one group. And an iteration's gradient steps of both groups as the recipe's loop takes them
 (:func:`~formation.training.learner.update_groups` on the rollout's batch), the groups one after
@@ -28,7 +28,6 @@ import json
 import platform
 import statistics
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -36,7 +35,7 @@ from hydra import compose, initialize_config_dir
 from torchrl.objectives import SoftUpdate
 
 from formation.models import GROUPS
-from formation.training.learner import update_groups
+from formation.training.learner import group_threads, update_groups
 from formation.training.losses import ForeachSoftUpdate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,9 +50,13 @@ def _recipe():
     return module
 
 
-def update_all(learners) -> None:
-    for learner in learners.values():
+def update_all(learners, seconds: dict[str, float] | None = None) -> None:
+    """One gradient step of each group (``seconds``: each group's time added)."""
+    for group, learner in learners.items():
+        t0 = time.perf_counter()
         learner.gradient_step(learner.buffer.sample())
+        if seconds is not None:
+            seconds[group] += time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,8 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     env, learners, explore = recipe.build(cfg)
     with torch.no_grad():
         rollout = env.rollout(args.steps, explore, break_when_any_done=False)
-    for learner in learners.values():
-        learner.update(rollout, learn=False)  # fills the buffer
+    update_groups(learners, rollout, learn=False)  # fills the buffers
     for _ in range(3):  # warm up: lazy buffers, optimiser states
         update_all(learners)
     # the soft updates of both kinds on the same losses (each construction copies the
@@ -85,11 +87,15 @@ def main(argv: list[str] | None = None) -> int:
         for kind in (SoftUpdate, ForeachSoftUpdate)
     }
     times, soft_times = [], {kind: [] for kind in softs}
+    by_group = {g: [] for g in GROUPS}
     for _ in range(args.rounds):
+        seconds = dict.fromkeys(GROUPS, 0.0)
         t0 = time.perf_counter()
         for _ in range(args.block):
-            update_all(learners)
+            update_all(learners, seconds)
         times.append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
+        for g in GROUPS:
+            by_group[g].append(seconds[g] / args.block * 1e3)
         for kind, updaters in softs.items():
             t0 = time.perf_counter()
             for _ in range(args.block):
@@ -97,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                     updater.step()
             soft_times[kind].append((time.perf_counter() - t0) / (args.block * len(GROUPS)) * 1e3)
     iteration = {"one_after_the_other": [], "side_by_side": []}
-    with ThreadPoolExecutor(len(GROUPS), initializer=torch.set_num_threads, initargs=(1,)) as pool:
+    with group_threads() as pool:  # the recipe's, with two or more threads
         for _ in range(args.rounds):
             for kind, executor in (("one_after_the_other", None), ("side_by_side", pool)):
                 t0 = time.perf_counter()
@@ -106,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "ms_per_group_update": round(statistics.median(times), 2),
         "min_ms_per_group_update": round(min(times), 2),
+        "ms_per_update_by_group": {g: round(statistics.median(t), 2) for g, t in by_group.items()},
         "ms_per_group_soft_update": {
             kind.__name__: round(statistics.median(t), 3) for kind, t in soft_times.items()
         },

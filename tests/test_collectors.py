@@ -22,7 +22,7 @@ from formation.training.collectors import (
     update_weights,
     worker_seed,
 )
-from formation.training.learner import annealing_steps
+from formation.training.learner import annealing_steps, update_groups
 from formation.training.schema import collector_options
 from formation.training.teacher import TEACHER_KEY
 
@@ -97,8 +97,7 @@ def _collect_and_learn(cfg) -> list:
                         td = batch.select((g, "observation")).clone()
                         learners[g].actor(td)
                         torch.testing.assert_close(td[g, "param"], batch[g, "param"])
-            for g in GROUPS:
-                learners[g].update(batch, learn=i > 0)
+            update_groups(learners, batch, learn=i > 0)
             update_weights(collector, explore)
             batches.append(batch.clone())
     finally:

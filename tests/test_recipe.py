@@ -332,15 +332,13 @@ def test_two_threads_train_the_groups_side_by_side_to_the_same_run(short_runs):
 
 
 def test_update_groups_on_threads_learns_as_one_after_the_other():
-    """update_groups with a pool: each group's steps run on a pool thread, the weights and
-    scalars are those of the groups one after the other, and the exploration type (which each
-    loss sets and restores) is as before."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """update_groups on the recipe's pool (group_threads): each group's steps run on a pool
+    thread, the weights and scalars are those of the groups one after the other, and the
+    exploration type (which each loss sets and restores) is as before."""
     from torchrl.envs.utils import exploration_type
 
     from formation.models import GROUPS
-    from formation.training.learner import update_groups
+    from formation.training.learner import group_threads, update_groups
 
     def built():
         torch.manual_seed(0)
@@ -364,11 +362,13 @@ def test_update_groups_on_threads_learns_as_one_after_the_other():
     before = exploration_type()
     torch.manual_seed(1)
     rows_one = update_groups(one, batch)
-    with ThreadPoolExecutor(2, thread_name_prefix="pool") as pool:
+    threads_before = torch.get_num_threads()
+    with group_threads() as pool:
         torch.manual_seed(1)
         rows_two = update_groups(two, batch, pool=pool)
     assert exploration_type() == before
-    assert all(name.startswith("pool") for name in threads.values()) and len(threads) == 2
+    assert torch.get_num_threads() == threads_before  # the pool's setting stays in its threads
+    assert all(n.startswith("group-learner") for n in threads.values()) and len(threads) == 2
     assert rows_one == rows_two and any(k.startswith("loss/leader") for k in rows_one)
     for g in GROUPS:
         for k, v in one[g].loss.state_dict().items():

@@ -11,8 +11,9 @@ formations of any size. :func:`make_training_env` builds the env they train in,
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from concurrent.futures import Executor
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -32,6 +33,7 @@ from formation.training.teacher import TEACHER_KEY, ClassicalFollowerLabels
 __all__ = [
     "GroupLearner",
     "update_groups",
+    "group_threads",
     "make_training_env",
     "make_learners",
     "make_exploration",
@@ -216,12 +218,6 @@ class GroupLearner:
         row[f"train/{group}/sigma"] = float(self.noise.sigma)
         return row
 
-    def update(self, batch: TensorDictBase, learn: bool = True) -> dict[str, float]:
-        """:meth:`store` ``batch`` and, with ``learn``, :meth:`learn` from :meth:`draw`'s
-        samples: one group's iteration on its own (:func:`update_groups` runs both)."""
-        self.store(batch)
-        return self.learn(self.draw()) if learn else {}
-
     def state_dict(self) -> dict:
         """What a resume restores: the loss (networks and targets), optimisers, noise."""
         return {
@@ -240,6 +236,20 @@ class GroupLearner:
         self.noise.sigma.copy_(state["sigma"])
 
 
+@contextlib.contextmanager
+def group_threads(parallel: bool = True) -> Iterator[ThreadPoolExecutor | None]:
+    """The pool :func:`update_groups` runs the groups on: a thread per agent group, each with
+    one intra-op thread (the two groups already keep two cores busy); None without
+    ``parallel`` (the groups learn one after the other in the calling thread)."""
+    if not parallel:
+        yield None
+        return
+    with ThreadPoolExecutor(
+        len(GROUPS), "group-learner", initializer=torch.set_num_threads, initargs=(1,)
+    ) as pool:
+        yield pool
+
+
 def update_groups(
     learners: Mapping[str, GroupLearner],
     batch: TensorDictBase,
@@ -252,9 +262,9 @@ def update_groups(
     Every sample is drawn in the calling thread, the leader's then the followers' (the order
     of one group after the other), so torch's generator is consumed the same way whether the
     groups then learn one after the other (``pool`` None) or side by side on ``pool``'s threads
-    (the leader's steps start while the followers' samples are drawn). The groups share no
-    tensor and the steps draw nothing: the same weights bit for bit, faster where the machine
-    has a core for each.
+    (:func:`group_threads`; the leader's steps start while the followers' samples are drawn).
+    The groups share no tensor and the steps draw nothing: the same weights bit for bit, faster
+    where the machine has a core for each.
 
     Returns:
         Both groups' scalars to log (:meth:`GroupLearner.learn`); none without ``learn``.

@@ -9,10 +9,8 @@ that picks ``best.pt``.
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +27,7 @@ from formation.sim.events import Event
 from formation.training.budget import RunBudget
 from formation.training.checkpointing import TrainState, continue_collection
 from formation.training.collectors import update_weights
-from formation.training.learner import GroupLearner, update_groups
+from formation.training.learner import GroupLearner, group_threads, update_groups
 
 __all__ = ["Schedule", "train", "validate", "episode_scalars"]
 
@@ -59,20 +57,6 @@ class Schedule:
     snapshot_interval_frames: int
     average_fraction: float
     checkpoint_interval_frames: int
-
-
-@contextlib.contextmanager
-def _group_threads(parallel: bool) -> Iterator[ThreadPoolExecutor | None]:
-    """A thread per agent group for :func:`~formation.training.learner.update_groups` (None:
-    the groups learn one after the other in this thread). Each runs its operations on one
-    intra-op thread: the two groups already keep two cores busy."""
-    if not parallel:
-        yield None
-        return
-    with ThreadPoolExecutor(
-        len(GROUPS), "group-learner", initializer=torch.set_num_threads, initargs=(1,)
-    ) as pool:
-        yield pool
 
 
 def _next(frames: int, every: int) -> int | None:
@@ -222,7 +206,7 @@ def train(
     t_updates, n_updates = 0.0, 0  # this process's gradient steps
     t_validation = 0.0  # the last validation's seconds
     mark = time.perf_counter()  # an iteration's usual work (collection, updates) since here
-    with _group_threads(parallel_groups) as pool:
+    with group_threads(parallel_groups) as pool:
         for batch in collector:
             state.iteration += 1
             state.frames += batch.numel()
