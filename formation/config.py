@@ -333,10 +333,10 @@ class Disturbances:
     """Followers that fail in every episode (distinct, drawn uniformly; the leader never
     fails), each at a time drawn uniformly from [failure_earliest_time,
     failure_latest_time]: it stops where it is and stays there, a vehicle the others must not
-    hit and sense among the discs as well as among their neighbours; its actions are ignored
-    and its rewards are zero. Each of its followers re-parents to
-    its nearest surviving ancestor, at the slot it has relative to that ancestor in the
-    episode's formation."""
+    hit and sense among the discs (at the layouts' smallest radius) as well as among their
+    neighbours; its actions are ignored and its rewards are zero. Each of its followers
+    re-parents to its nearest surviving ancestor, at the slot it has relative to that ancestor
+    in the episode's formation."""
     failure_earliest_time: float = 20.0
     """s after the reset (the settling time of the evaluation's slot error); with failures at
     least one step, ``world.dt``."""

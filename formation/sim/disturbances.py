@@ -19,7 +19,14 @@ from formation.sim.formations import level_offsets
 from formation.sim.layouts import INACTIVE
 from formation.tree import Formation
 
-__all__ = ["Faults", "ActuationDelay", "perceived", "failed_discs", "ancestor_matrix"]
+__all__ = [
+    "Faults",
+    "ActuationDelay",
+    "perceived",
+    "failed_discs",
+    "failed_disc_radius",
+    "ancestor_matrix",
+]
 
 
 def ancestor_matrix(parent_index: torch.Tensor, depth: int) -> torch.Tensor:
@@ -183,6 +190,17 @@ def perceived(
     return position, heading
 
 
+def failed_disc_radius(config: EnvConfig) -> float:
+    """The radius of the disc the others sense at a failed vehicle, m: the layouts' smallest
+    (``obstacles.min_obstacle_radius``), at least the vehicle's own (``vehicles.vehicle_radius``).
+
+    Example:
+        >>> failed_disc_radius(EnvConfig())
+        8.0
+    """
+    return max(config.obstacles.min_obstacle_radius, config.vehicles.vehicle_radius)
+
+
 def failed_discs(
     obstacles: torch.Tensor,
     position: torch.Tensor,
@@ -191,15 +209,17 @@ def failed_discs(
     envs: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The discs the vehicles sense: ``obstacles`` ``(b, M, 3)`` and, with ``faults``, one more
-    disc per vehicle, ``(b, M + n, 3)``: ``(x, y, vehicles.vehicle_radius)`` at a failed
-    vehicle's ``position`` ``(b, n, 2)`` (m, world frame), inactive for the others. So the
-    others sense a failed vehicle as an obstacle (and as a neighbour, as before), and a policy
-    that learned to keep clear of discs keeps clear of it. ``envs``: the indices of the envs
-    ``obstacles`` and ``position`` belong to (default: all)."""
+    disc per vehicle, ``(b, M + n, 3)``: ``(x, y, r)`` at a failed vehicle's ``position``
+    ``(b, n, 2)`` (m, world frame), inactive for the others. So the others sense a failed
+    vehicle as an obstacle (and as a neighbour, as before), and a policy that learned to keep
+    clear of discs keeps clear of it. ``r`` is :func:`failed_disc_radius`: the smallest disc of
+    the layouts, not the vehicle's own 1 m, which no training layout holds (the contact is still
+    the vehicles' discs touching). ``envs``: the indices of the envs ``obstacles`` and
+    ``position`` belong to (default: all)."""
     if faults is None:
         return obstacles
     failed = faults.failed if envs is None else faults.failed[envs]
-    radius = torch.full_like(position[..., :1], config.vehicles.vehicle_radius)
+    radius = torch.full_like(position[..., :1], failed_disc_radius(config))
     inactive = position.new_tensor([INACTIVE, INACTIVE, 0.0])
     discs = torch.where(failed.unsqueeze(-1), torch.cat((position, radius), -1), inactive)
     return torch.cat((obstacles, discs), dim=1)
