@@ -305,3 +305,19 @@ def test_the_episode_state_holds_the_failures_and_the_delay_queue():
         assert torch.equal(env.episode_parents(), other.episode_parents())
     with pytest.raises(ValueError, match="no '_faults.failed'"):
         load_episode_state(other, {k: v for k, v in saved.items() if k != "_faults.failed"})
+
+
+def test_the_larger_sensed_disc_of_a_failed_vehicle_is_not_a_contact():
+    from formation.sim.events import Event
+
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], config=failures(1), seed=0)
+    td = env.reset()
+    env._faults.failed[0, 1] = True  # f1 out ...
+    env.speed.zero_()
+    env.position[0, 2] = env.position[0, 1] + torch.tensor([0.0, 4.0])  # ... f2 4 m beside it
+    td.set(("leader", "action"), torch.zeros(1, 1, 1))
+    td.set(("followers", "action"), torch.tensor([[[0.0, -1.0], [0.0, -1.0]]]))  # brake
+    nxt = env.step(td)["next"]
+    # f2 senses a disc whose surface is 4 m inside it (8-m radius) yet touches nothing: contacts
+    # are the 1-m vehicles' discs (2 m apart)
+    assert int(nxt["event"]) == int(Event.NONE) and not bool(nxt["done"].any())
