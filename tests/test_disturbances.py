@@ -151,7 +151,7 @@ def test_the_shield_refuses_an_actuation_delay():
 
 
 def test_a_failed_vehicle_is_sensed_as_a_disc():
-    from formation.sim.disturbances import failed_disc_radius, failed_discs
+    from formation.sim.disturbances import failed_discs
     from formation.sim.features import feature_slice
 
     env = FormationEnv("paper-3", num_envs=2, obstacles=[], config=failures(1), seed=0)
@@ -162,7 +162,6 @@ def test_a_failed_vehicle_is_sensed_as_a_disc():
     torch.testing.assert_close(discs[0, -2, :2], env.position[0, 1])
     # sensed at the layouts' smallest disc (8 m), not the vehicle's 1 m no training disc has
     assert float(discs[0, -2, 2]) == env.config.obstacles.min_obstacle_radius == 8.0
-    assert failed_disc_radius(env.config) == 8.0
     assert bool((discs[1, -3:, :2] > 1e5).all())  # env 1: nothing failed, nothing added
     td = env._observe(torch.zeros(2, 3, dtype=torch.long), torch.zeros(2, dtype=torch.long), None)
     block = td["followers", "observation"][..., feature_slice(env.config, "followers", "obstacles")]
