@@ -259,6 +259,22 @@ def test_large_formation_fits_the_map():
     assert not td["done"].any()
 
 
+@pytest.mark.parametrize("layouts", ["bank", "validation"])
+def test_fixed_layouts_keep_the_start_clearance_of_a_moved_leader(layouts):
+    # the banks are drawn around the paper's leader start; recursive-27 starts its leader
+    # about 70 m from it, where 16 of the 100 bank layouts had a disc within 60 m
+    env = FormationEnv(Formation.recursive(3), num_envs=100, obstacles=layouts)
+    discs, leader = env.obstacles, env.starts[0]
+    assert float((leader - torch.tensor(env.config.world.leader_start)).norm()) > 60.0
+    active = discs[..., 2] > 0
+    surface = (discs[..., :2] - leader).norm(dim=-1) - discs[..., 2]
+    assert float(surface[active].min()) >= env.config.obstacles.start_clearance
+    paper = FormationEnv("paper-9", num_envs=100, obstacles=layouts)
+    kept = (env.obstacles == paper.obstacles).all(-1) | ~active
+    assert bool(kept.all())  # only discs are removed, none moved
+    assert int(active.sum()) < int((paper.obstacles[..., 2] > 0).sum())
+
+
 # ---------------------------------------------------------------- bad input
 def test_wrong_action_shape():
     env = FormationEnv("paper-3", num_envs=2)

@@ -212,8 +212,10 @@ def fixed_layouts(
             ``(b, M, 3)`` of per-env layouts, m.
         config: the env's config.
         b: number of envs.
-        starts: ``(n, 2)`` the vehicles' starts, m: bank discs within ``clearance`` of one are
-            deactivated.
+        starts: ``(n, 2)`` the vehicles' starts, the leader first, m: bank and validation
+            discs within ``clearance`` of one are deactivated, and those within
+            ``obstacles.start_clearance`` of the leader's (the banks are drawn around the
+            paper's leader start; a formation moved inward starts its leader elsewhere).
     """
     cfg = config
     if isinstance(obstacles, str):
@@ -225,6 +227,7 @@ def fixed_layouts(
         bank = evaluation_bank(cfg) if obstacles == "bank" else validation_bank(cfg)
         index = (torch.arange(b) + int(bank_offset)) % bank.shape[0]
         layouts = clear_starts(bank[index], starts, clearance)
+        layouts = clear_starts(layouts, starts[:1], cfg.obstacles.start_clearance)
     elif isinstance(obstacles, torch.Tensor) and obstacles.ndim == 3:
         if obstacles.shape[0] != b or obstacles.shape[-1] != 3:
             raise ValueError(
