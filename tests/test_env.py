@@ -10,6 +10,7 @@ from formation import (
     Formation,
     FormationEnv,
     FormationError,
+    evaluation_bank,
 )
 
 
@@ -262,10 +263,14 @@ def test_large_formation_fits_the_map():
 @pytest.mark.parametrize("layouts", ["bank", "validation"])
 def test_fixed_layouts_keep_the_start_clearance_of_a_moved_leader(layouts):
     # the banks are drawn around the paper's leader start; recursive-27 starts its leader
-    # about 70 m from it, where 16 of the 100 bank layouts had a disc within 60 m
+    # 71 m from it, where 17 of the 100 bank layouts had a disc within 60 m
     env = FormationEnv(Formation.recursive(3), num_envs=100, obstacles=layouts)
     discs, leader = env.obstacles, env.starts[0]
     assert float((leader - torch.tensor(env.config.world.leader_start)).norm()) > 60.0
+    if layouts == "bank":  # the count docs/task.md gives
+        bank = evaluation_bank()
+        near = (bank[..., :2] - leader).norm(dim=-1) - bank[..., 2] < 60.0
+        assert int((near & (bank[..., 2] > 0)).any(-1).sum()) == 17
     active = discs[..., 2] > 0
     surface = (discs[..., :2] - leader).norm(dim=-1) - discs[..., 2]
     assert float(surface[active].min()) >= env.config.obstacles.start_clearance
