@@ -99,7 +99,7 @@ shield:                      # a safety filter of the actions at evaluation: nev
   report_rows: true          # the report adds "ddpg + shield" and "classical + shield" rows
   horizon_steps: 3           # a vehicle keeps its action unless holding it this many steps comes within margin of a contact ...
   leader_turn_angle: 0.6     # ... the leader's horizon: long enough to turn this far at its turn range, rad
-  margin: 1.0                # clearance kept beyond contact, m
+  margin: 3.0                # clearance kept beyond contact, m
   turn_candidates: 9         # turn actions over [-1, 1] tried (each with the policy's acceleration and braking)
 
 logger:

@@ -187,5 +187,5 @@ def test_evaluate_refuses_a_shield_that_is_not_options():
 def test_shielded_wraps_only_when_asked():
     env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
     assert shielded(straight, env, None) is straight and shielded(straight, env, False) is straight
-    assert shielded(straight, env, True).margin == 1.0
-    assert shielded(straight, env, {"margin": 3.0}).margin == 3.0
+    assert shielded(straight, env, True).margin == 3.0
+    assert shielded(straight, env, {"margin": 1.0}).margin == 1.0

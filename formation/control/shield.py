@@ -43,7 +43,7 @@ def check_shield_options(
     *,
     horizon_steps: int = 3,
     leader_turn_angle: float = 0.6,
-    margin: float = 1.0,
+    margin: float = 3.0,
     turn_candidates: int = 9,
 ) -> dict:
     """The :class:`SafetyShield` options, checked (its arguments but the policy and the env).
@@ -129,7 +129,7 @@ class SafetyShield:
         *,
         horizon_steps: int = 3,
         leader_turn_angle: float = 0.6,
-        margin: float = 1.0,
+        margin: float = 3.0,
         turn_candidates: int = 9,
     ) -> None:
         if not isinstance(env, FormationEnv):

@@ -103,7 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--shield-horizon-steps", type=int, help="with --shield (default 3)")
     p.add_argument("--shield-leader-turn-angle", type=float, help="rad (default 0.6)")
-    p.add_argument("--shield-margin", type=float, help="m (default 1.0)")
+    p.add_argument("--shield-margin", type=float, help="m (default 3.0)")
     p.add_argument("--shield-turn-candidates", type=int, help="(default 9)")
     p.add_argument(
         "--formation",
