@@ -2,15 +2,18 @@
 would collide, and fails loudly on bad input."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from formation import EnvConfig, FormationEnv
 from formation.control.shield import SafetyShield, check_shield_options, shielded, speed_limits
 from formation.evaluation.harness import evaluate
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def straight(td):
@@ -143,6 +146,20 @@ def test_bad_options_name_the_problem(options, message):
     env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
     with pytest.raises(ValueError, match=message):
         SafetyShield(straight, env, **options)
+
+
+def test_an_option_of_another_name_is_refused_with_its_name():
+    env = FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0)
+    with pytest.raises(TypeError, match="horizon"):
+        SafetyShield(straight, env, horizon=3)
+
+
+def test_the_recipe_shields_with_the_shields_defaults():
+    recipe = yaml.safe_load((ROOT / "recipes" / "ddpg_formation.yaml").read_text())["shield"]
+    recipe.pop("report_rows")
+    assert recipe == check_shield_options()
+    shield = SafetyShield(straight, FormationEnv("paper-3", num_envs=1, obstacles=[], seed=0))
+    assert (shield.horizon_steps, shield.margin) == (recipe["horizon_steps"], recipe["margin"])
 
 
 def test_shield_needs_the_formation_env():

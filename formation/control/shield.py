@@ -106,6 +106,8 @@ class SafetyShield:
         policy: writes ``("leader", "action")`` ``[B, 1, 1]`` and ``("followers", "action")``
             ``[B, N, 2]`` into the env's output TensorDict.
         env: the env the policy drives (its obstacles, turn ranges, speed limits and config).
+        **options: as for :func:`check_shield_options`, whose defaults are the shield's
+            (``horizon_steps=3, leader_turn_angle=0.6, margin=3.0, turn_candidates=9``):
         horizon_steps: steps of ``env.config.world.dt`` over which each candidate is held, >= 1.
         leader_turn_angle: the leader holds its candidates long enough to turn this far at
             its turn range, rad, > 0 (at least ``horizon_steps``; its turn range shrinks with
@@ -116,32 +118,18 @@ class SafetyShield:
         turn_candidates: turn actions evenly spread over [-1, 1], >= 2 (an odd count holds 0).
 
     Raises:
-        TypeError: ``env`` is not a FormationEnv.
+        TypeError: ``env`` is not a FormationEnv, or an option of another name.
         ValueError: a bad argument, an env with an actuation delay (the shield's prediction
             applies a candidate at once), or (when called) a NaN or infinite action from the policy,
             which the shield would otherwise replace silently.
     """
 
-    def __init__(
-        self,
-        policy,
-        env: FormationEnv,
-        *,
-        horizon_steps: int = 3,
-        leader_turn_angle: float = 0.6,
-        margin: float = 3.0,
-        turn_candidates: int = 9,
-    ) -> None:
+    def __init__(self, policy, env: FormationEnv, **options) -> None:
         if not isinstance(env, FormationEnv):
             raise TypeError(f"the shield needs the FormationEnv it filters for, got {env!r}")
         if (why := shield_refusal(env.config)) is not None:
             raise ValueError(why)
-        opts = check_shield_options(
-            horizon_steps=horizon_steps,
-            leader_turn_angle=leader_turn_angle,
-            margin=margin,
-            turn_candidates=turn_candidates,
-        )
+        opts = check_shield_options(**options)  # its defaults are the shield's
         self.policy, self.env = policy, env
         self.horizon_steps, self.margin = opts["horizon_steps"], opts["margin"]
         self.leader_turn_angle = opts["leader_turn_angle"]

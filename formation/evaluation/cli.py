@@ -101,10 +101,15 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run the policy behind the safety shield (formation.control.shield.SafetyShield)",
     )
-    p.add_argument("--shield-horizon-steps", type=int, help="with --shield (default 3)")
-    p.add_argument("--shield-leader-turn-angle", type=float, help="rad (default 0.6)")
-    p.add_argument("--shield-margin", type=float, help="m (default 3.0)")
-    p.add_argument("--shield-turn-candidates", type=int, help="(default 9)")
+    shield = check_shield_options()  # the defaults
+    for name, kind, unit in (
+        ("horizon_steps", int, "with --shield; "),
+        ("leader_turn_angle", float, "rad; "),
+        ("margin", float, "m; "),
+        ("turn_candidates", int, ""),
+    ):
+        flag = "--shield-" + name.replace("_", "-")
+        p.add_argument(flag, type=kind, help=f"({unit}default {shield[name]:g})")
     p.add_argument(
         "--formation",
         nargs="+",
