@@ -106,8 +106,9 @@ class SafetyShield:
         policy: writes ``("leader", "action")`` ``[B, 1, 1]`` and ``("followers", "action")``
             ``[B, N, 2]`` into the env's output TensorDict.
         env: the env the policy drives (its obstacles, turn ranges, speed limits and config).
-        **options: as for :func:`check_shield_options`, whose defaults are the shield's
-            (``horizon_steps=3, leader_turn_angle=0.6, margin=3.0, turn_candidates=9``):
+        **options: as for :func:`check_shield_options`, whose signature holds the shield's
+            defaults (the command line's ``--shield-*`` help reads them from it, and a test
+            holds the recipe's ``shield`` section to them):
         horizon_steps: steps of ``env.config.world.dt`` over which each candidate is held, >= 1.
         leader_turn_angle: the leader holds its candidates long enough to turn this far at
             its turn range, rad, > 0 (at least ``horizon_steps``; its turn range shrinks with
