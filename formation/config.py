@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from formation.config_fields import REMOVED_OPTIONS
+from formation.config_fields import add_change as _add
+from formation.config_fields import at_least_zero as _at_least_zero
 from formation.config_fields import check as _check
 from formation.config_fields import check_types as _check_types
 from formation.config_fields import finite_pair as _pair
@@ -249,18 +251,11 @@ class Rewards:
         _check(
             self,
             [
-                (self.goal_reward >= 0, "goal_reward must be >= 0"),
-                (self.collision_penalty >= 0, "collision_penalty must be >= 0"),
-                (self.leader_clearance_weight >= 0, "leader_clearance_weight must be >= 0"),
-                (self.leader_clearance_margin >= 0, "leader_clearance_margin must be >= 0"),
-                (self.leader_turn_change_weight >= 0, "leader_turn_change_weight must be >= 0"),
-                (
-                    self.leader_turn_change_free_distance >= 0,
-                    "leader_turn_change_free_distance must be >= 0",
-                ),
-                (
-                    self.follower_turn_change_weight >= 0,
-                    "follower_turn_change_weight must be >= 0",
+                *_at_least_zero(
+                    self,
+                    "goal_reward collision_penalty leader_clearance_weight leader_clearance_margin "
+                    "leader_turn_change_weight leader_turn_change_free_distance "
+                    "follower_turn_change_weight",
                 ),
                 (self.formation_error_cap > 0, "formation_error_cap must be > 0"),
                 (self.in_slot_radius > 0, "in_slot_radius must be > 0"),
@@ -294,9 +289,21 @@ class Randomization:
     """Every random layout also has this many discs (drawn the same way, last in
     ``env.obstacles``) that only the followers sense: a follower that comes into contact with
     one pays the collision penalty once, and nothing ends."""
+    training_position_noise: float = 0.0
+    """Standard deviation of a Gaussian error on every position an observation is computed
+    from, added to ``disturbances.position_noise``'s, m: full until the env has taken
+    ``training_noise_fade_start`` steps, then falling linearly to zero at
+    ``training_noise_fade_end`` (``formation.sim.disturbances.noise_std``)."""
+    training_heading_noise: float = 0.0
+    """The same for headings, rad."""
+    training_noise_fade_start: int = 0
+    """Steps of the env (since it was built, a resume's included) at full noise; from
+    ``training_noise_fade_end`` on none (0: no fade)."""
+    training_noise_fade_end: int = 0
 
     def __post_init__(self) -> None:
         _check_types(self)
+        start, end = self.training_noise_fade_start, self.training_noise_fade_end
         _check(
             self,
             [
@@ -308,6 +315,10 @@ class Randomization:
                 (0 <= self.start_jitter <= 1, "need 0 <= start_jitter <= 1"),
                 (self.leader_width_scale_max >= 1, "leader_width_scale_max must be >= 1"),
                 (self.follower_only_obstacles >= 0, "follower_only_obstacles must be >= 0"),
+                *_at_least_zero(
+                    self, "training_position_noise training_heading_noise training_noise_fade_start"
+                ),
+                (end == 0 or start <= end, "need training_noise_fade_start <= _end (or _end = 0)"),
             ],
         )
 
@@ -437,16 +448,16 @@ class EnvConfig:
                 if not isinstance(value, Mapping):
                     raise TypeError(f"EnvConfig.{key} must be a mapping of its keys, got {value!r}")
                 for sub, v in value.items():
-                    _add(per_group, key, sub, v)
+                    _add(per_group, GROUPS, key, sub, v)
             elif "." in key:
                 group, sub = key.split(".", 1)
                 if group not in GROUPS:
                     raise TypeError(
                         f"unknown EnvConfig group {group!r} in {key!r}; groups: {', '.join(GROUPS)}"
                     )
-                _add(per_group, group, sub, value)
+                _add(per_group, GROUPS, group, sub, value)
             elif key in _GROUP_OF:
-                _add(per_group, _GROUP_OF[key], key, value)
+                _add(per_group, GROUPS, _GROUP_OF[key], key, value)
             elif key in REMOVED_OPTIONS:
                 if value != REMOVED_OPTIONS[key]:
                     raise ValueError(
@@ -482,19 +493,3 @@ class EnvConfig:
         out["world"]["target"] = list(self.world.target)
         out["world"]["leader_start"] = list(self.world.leader_start)
         return out
-
-
-def _add(per_group: dict[str, dict[str, Any]], group: str, key: str, value: Any) -> None:
-    cls = GROUPS[group]
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    if key not in names:
-        if key in REMOVED_OPTIONS and value == REMOVED_OPTIONS[key]:
-            return
-        raise TypeError(
-            f"unknown EnvConfig key {group}.{key}; {group} keys: {', '.join(sorted(names))}"
-        )
-    if key in per_group[group]:
-        raise TypeError(f"EnvConfig key {group}.{key} given twice")
-    if names[key].type == "float" and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    per_group[group][key] = value

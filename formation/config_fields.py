@@ -7,7 +7,8 @@ import dataclasses
 import math
 from typing import Any
 
-__all__ = ["check_types", "check", "finite_pair", "REMOVED_OPTIONS"]
+__all__ = ["check_types", "check", "finite_pair", "REMOVED_OPTIONS", "add_change"]
+__all__ += ["at_least_zero"]
 
 
 def check_types(group: object) -> None:
@@ -30,6 +31,11 @@ def check(group: object, checks: list[tuple[bool, str]]) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(f"EnvConfig.{type(group).__name__.lower()}: {message}")
+
+
+def at_least_zero(group: object, names: str) -> list[tuple[bool, str]]:
+    """The checks (for :func:`check`) that each field of the space-separated ``names`` is >= 0."""
+    return [(getattr(group, n) >= 0, f"{n} must be >= 0") for n in names.split()]
 
 
 def finite_pair(name: str, value: object) -> tuple[float, float]:
@@ -62,3 +68,24 @@ REMOVED_OPTIONS: dict[str, Any] = {
 """Options of formation 0.1 that lost their experiments (``docs/experiments``), with the value
 that meant 'off'. A flat config of 0.1 (a checkpoint's) that leaves them off loads; one that
 sets any is refused with its name."""
+
+
+def add_change(
+    per_group: dict[str, dict[str, Any]], groups: dict[str, type], group: str, key: str, value: Any
+) -> None:
+    """Adds ``value`` for ``group.key`` to ``per_group`` (``EnvConfig.replace``'s changes by
+    group; ``groups``: the group classes by name), a float field's integer as a float.
+    ``TypeError`` for an unknown key or one given twice; a removed option at its off value is
+    dropped."""
+    names = {f.name: f for f in dataclasses.fields(groups[group])}
+    if key not in names:
+        if key in REMOVED_OPTIONS and value == REMOVED_OPTIONS[key]:
+            return
+        raise TypeError(
+            f"unknown EnvConfig key {group}.{key}; {group} keys: {', '.join(sorted(names))}"
+        )
+    if key in per_group[group]:
+        raise TypeError(f"EnvConfig key {group}.{key} given twice")
+    if names[key].type == "float" and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    per_group[group][key] = value

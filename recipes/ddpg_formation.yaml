@@ -37,6 +37,10 @@ env:
       start_jitter: 0.5                # each follower starts up to this times its slot distance off its start, m per m
       leader_width_scale_max: 3.0      # the leader trains with its half-width and radius widened by a factor drawn from [1, this]
       follower_only_obstacles: 8       # extra discs per layout that only the followers sense (contact: the collision penalty, ends nothing)
+      training_position_noise: 0.5     # m: Gaussian error on every position the observations are computed from (the physics stays exact)
+      training_heading_noise: 0.05     # rad: the same on every heading
+      training_noise_fade_start: 5000  # env steps at full noise (half the run: collector.total_frames / env.num_envs = 10,000)
+      training_noise_fade_end: 8000    # env steps from which it is off, falling linearly before (80 % of the run)
 
 collector:
   frames_per_batch: 640      # env steps per iteration, all formations together

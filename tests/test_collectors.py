@@ -3,6 +3,7 @@ processes with TorchRL's ``MultiSyncCollector`` / ``MultiAsyncCollector``, and R
 ``RayCollector``. Worker processes start by spawning (each imports torch and TorchRL), so each
 collector here costs seconds before its first batch; the longer runs are marked slow."""
 
+import dataclasses
 import importlib.util
 import json
 import pickle
@@ -72,6 +73,8 @@ def test_the_factories_pickle_and_build_the_trainers_structure():
     worker_env = env_factory()
     assert worker_env.batch_size == torch.Size([4])  # env.num_envs / workers
     assert TEACHER_KEY in worker_env.observation_spec.keys(True)
+    resumed = dataclasses.replace(env_factory, steps_taken=30)()  # where the noise's fade is
+    assert resumed.base_env.steps_taken == 30 and worker_env.base_env.steps_taken == 0
 
 
 # ----------------------------------------------------------------------------- 2 processes

@@ -11,7 +11,7 @@ from formation.control.classical import ClassicalController
 from formation.evaluation import evaluate
 from formation.evaluation.suites import suite
 from formation.evaluation.tables import to_markdown
-from formation.sim.disturbances import Faults, ancestor_matrix
+from formation.sim.disturbances import Faults, ancestor_matrix, noise_std
 from formation.sim.formations import slot_positions
 from formation.tree import Formation
 
@@ -217,6 +217,24 @@ def test_noise_changes_the_observations_only():
         assert not torch.equal(a["leader", "observation"], b["leader", "observation"])
 
 
+def test_the_training_noise_fades_out_and_is_never_in_evaluation():
+    fade = {"training_position_noise": 0.5, "training_heading_noise": 0.05}
+    fade |= {"training_noise_fade_start": 5, "training_noise_fade_end": 10}
+    cfg = EnvConfig().replace(randomization=fade)
+    assert [noise_std(cfg, t)[0] for t in (0, 5, 6, 9, 10, 50)] == pytest.approx(
+        [0.5, 0.5, 0.4, 0.1, 0.0, 0.0]
+    )
+    assert noise_std(cfg.evaluation(), 0) == (0.0, 0.0)
+    clean = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0)
+    noisy = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0, config=cfg)
+    actions = _actions(clean, 14)
+    for t, (a, b) in enumerate(zip(_rollout(clean, actions), _rollout(noisy, actions)), 1):
+        assert torch.equal(a["followers", "position"], b["followers", "position"])
+        same = torch.equal(a["followers", "observation"], b["followers", "observation"])
+        assert same == (t >= 10), t  # the bank draws nothing else: only the noise differs
+    assert noisy.steps_taken == 14
+
+
 def test_a_one_step_delay_applies_the_previous_action():
     delayed_cfg = EnvConfig().replace(**{"disturbances.actuation_delay": 1})
     plain = FormationEnv("paper-3", num_envs=3, obstacles="bank", seed=0)
@@ -236,6 +254,11 @@ def test_a_one_step_delay_applies_the_previous_action():
         ({"disturbances.failures": -1}, "failures must be >= 0"),
         ({"disturbances.position_noise": -0.1}, "position_noise must be >= 0"),
         ({"disturbances.actuation_delay": -1}, "actuation_delay must be >= 0"),
+        ({"randomization.training_position_noise": -0.1}, "training_position_noise must be"),
+        (
+            {"randomization.training_noise_fade_start": 9, "training_noise_fade_end": 5},
+            "training_noise_fade_start <= _end",
+        ),
         (
             {"disturbances.failure_earliest_time": 50.0, "disturbances.failure_latest_time": 40.0},
             "failure_earliest_time <= failure_latest_time",

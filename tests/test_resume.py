@@ -38,6 +38,8 @@ TINY = [
     "logger.backend=none",
     "logger.progress_bar=false",
     "train.time_budget_s=0",
+    "env.config.randomization.training_noise_fade_start=50",  # the fade runs across the kill
+    "env.config.randomization.training_noise_fade_end=150",
 ]
 ENV = {**os.environ, "WANDB_MODE": "disabled", "MPLBACKEND": "Agg"}
 

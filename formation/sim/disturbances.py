@@ -1,6 +1,7 @@
 """What goes wrong in an episode (:class:`~formation.config.Disturbances`): followers that fail
-and the re-parenting of their followers (:class:`Faults`), noisy sensing (:func:`perceived`)
-and late actuation (:class:`ActuationDelay`).
+and the re-parenting of their followers (:class:`Faults`), noisy sensing (:func:`perceived`,
+with the training's fading noise of :func:`noise_std`) and late actuation
+(:class:`ActuationDelay`).
 
 Everything is batched over envs and vehicles; the only loops run over tree levels or delay
 steps. Every random draw comes from the env's generator, and none is made while the
@@ -22,6 +23,7 @@ from formation.tree import Formation
 __all__ = [
     "Faults",
     "ActuationDelay",
+    "noise_std",
     "perceived",
     "failed_discs",
     "failed_disc_radius",
@@ -174,19 +176,43 @@ class ActuationDelay:
         return applied[0], applied[1]
 
 
+def noise_std(config: EnvConfig, steps: int) -> tuple[float, float]:
+    """The standard deviations of the observations' position error (m) and heading error
+    (rad) after ``steps`` steps of the env: ``disturbances``' noise plus ``randomization``'s
+    training noise at its fade's share (full until ``training_noise_fade_start`` steps, zero
+    from ``training_noise_fade_end``, linear between; no fade when that is 0).
+
+    Example:
+        >>> from formation.config import EnvConfig
+        >>> fade = {"training_noise_fade_start": 50, "training_noise_fade_end": 80}
+        >>> config = EnvConfig().replace(randomization={"training_position_noise": 0.5, **fade})
+        >>> noise_std(config, 50), noise_std(config, 65), noise_std(config, 80)
+        ((0.5, 0.0), (0.25, 0.0), (0.0, 0.0))
+    """
+    d, r = config.disturbances, config.randomization
+    start, end = r.training_noise_fade_start, r.training_noise_fade_end
+    share = 1.0 if end == 0 or steps <= start else max(0.0, (end - steps) / max(end - start, 1))
+    return (
+        d.position_noise + share * r.training_position_noise,
+        d.heading_noise + share * r.training_heading_noise,
+    )
+
+
 def perceived(
-    position: torch.Tensor, heading: torch.Tensor, config: EnvConfig, generator: torch.Generator
+    position: torch.Tensor,
+    heading: torch.Tensor,
+    std: tuple[float, float],
+    generator: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``position`` ``(b, n, 2)`` (m) and ``heading`` ``(b, n)`` (rad) as the observations see
-    them: plus independent Gaussian errors of ``disturbances.position_noise`` (per axis) and
-    ``heading_noise`` standard deviation, where those are > 0."""
-    d = config.disturbances
-    if d.position_noise > 0:
+    them: plus independent Gaussian errors of standard deviation ``std`` (position per axis,
+    m; heading, rad; :func:`noise_std`), where those are > 0."""
+    if std[0] > 0:
         noise = torch.randn(position.shape, generator=generator, device=position.device)
-        position = position + d.position_noise * noise
-    if d.heading_noise > 0:
+        position = position + std[0] * noise
+    if std[1] > 0:
         noise = torch.randn(heading.shape, generator=generator, device=heading.device)
-        heading = heading + d.heading_noise * noise
+        heading = heading + std[1] * noise
     return position, heading
 
 

@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 from formation.config import EnvConfig
 from formation.sim.actions import check_actions, controls_of
 from formation.sim.collisions import step_events
-from formation.sim.disturbances import ActuationDelay, Faults, failed_discs, perceived
+from formation.sim.disturbances import ActuationDelay, Faults, failed_discs, noise_std, perceived
 from formation.sim.dynamics import leader_turn_range, unicycle_step
 from formation.sim.features import observations
 from formation.sim.formations import draw_formations, slot_positions, start_positions
@@ -35,12 +35,7 @@ from formation.sim.layouts import (
 from formation.sim.neighbours import use_grid
 from formation.sim.outputs import pack
 from formation.sim.rewards import RewardInputs, reward_terms, turn_changes
-from formation.sim.sensing import (
-    Senses,
-    obstacle_offsets,
-    pairwise_offsets,
-    sense_obstacles,
-)
+from formation.sim.sensing import Senses, obstacle_offsets, pairwise_offsets, sense_obstacles
 from formation.sim.specs import make_specs
 from formation.tree import Formation, as_formation
 
@@ -63,7 +58,8 @@ class FormationEnv(EnvBase):
     ended is ``truncated``. All vehicles of a formation reset together. ``env.obstacles``
     ``(num_envs, M, 3)`` holds the current discs ``(x, y, r)``, world frame, m; with
     ``randomization.follower_only_obstacles = k`` its last k discs are sensed and paid for by
-    the followers only, and end nothing.
+    the followers only, and end nothing. ``env.steps_taken`` counts its steps since it was built
+    (what the training noise fades by, ``formation.sim.disturbances.noise_std``).
 
     Args:
         formation: a :class:`~formation.tree.Formation`, a preset name (``"paper-9"``) or a
@@ -237,6 +233,7 @@ class FormationEnv(EnvBase):
         self.speed = torch.zeros(b, n, device=dev)
         self.turn_rate = torch.zeros(b, n, device=dev)  # last applied omega, rad/s
         self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
+        self.steps_taken = 0  # every env's steps since construction (a resume sets it)
         # each follower touching a follower-only disc at the last step (B, N): entering pays once
         self.follower_only_contact = torch.zeros(b, n - 1, dtype=torch.bool, device=dev)
         d = self.config.disturbances
@@ -366,6 +363,7 @@ class FormationEnv(EnvBase):
         )
         self.turn_rate = omega
         self.step_count = self.step_count + 1
+        self.steps_taken += 1
 
     def _sense(
         self,
@@ -475,8 +473,8 @@ class FormationEnv(EnvBase):
             slot = self.formation_slots(pos, heading, envs)
             slots = (slot, planar_norm(slot - pos[:, 1:]))
         seen_pos, seen_heading, seen_senses, seen_slot = pos, heading, senses, slots[0]
-        if noisy := (cfg.disturbances.position_noise > 0 or cfg.disturbances.heading_noise > 0):
-            seen_pos, seen_heading = perceived(pos, heading, cfg, self._gen)
+        if noisy := max(std := noise_std(cfg, self.steps_taken)) > 0:
+            seen_pos, seen_heading = perceived(pos, heading, std, self._gen)
             seen_slot = self.formation_slots(seen_pos, seen_heading, envs)
         if noisy or self._faults is not None:  # failed vehicles are sensed as discs too
             seen = failed_discs(obstacles, seen_pos, self._faults, cfg, envs)

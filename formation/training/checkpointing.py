@@ -194,7 +194,8 @@ def resume(
     average_fraction: float,
 ) -> TrainState:
     """Restores a run from its checkpoint: the learners in place, torch's and ``env``'s random
-    states, and the progress it returns (without snapshots when ``average_fraction`` is 0)."""
+    states and steps taken, and the progress it returns (without snapshots when
+    ``average_fraction`` is 0)."""
     ckpt = load_checkpoint(path)
     for g in GROUPS:
         learners[g].load_state_dict(
@@ -222,6 +223,7 @@ def resume(
         state.continuation = {**ckpt["continuation"], "torch_rng": ckpt["rng"]["torch"]}
     torch.set_rng_state(ckpt["rng"]["torch"])
     env.generator.set_state(ckpt["rng"]["env"])
+    env.steps_taken = state.frames // env.num_envs  # where the training noise's fade stands
     return state
 
 

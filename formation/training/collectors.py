@@ -23,6 +23,7 @@ generator are seeded by TorchRL's ``set_seed``, distinctly per worker, from
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import warnings
 from collections.abc import Mapping
@@ -99,7 +100,8 @@ class EnvFactory:
     the teacher's labels included): ``num_envs`` formations of ``formation`` in ``config``.
 
     ``seed`` seeds the env at construction; the collector then seeds it again through
-    ``set_seed`` (:func:`worker_seed`), so that each worker's differs.
+    ``set_seed`` (:func:`worker_seed`), so that each worker's differs. ``steps_taken``: the
+    steps the run's envs have taken before (a resumed run's, for the training noise's fade).
     """
 
     formation: str
@@ -108,9 +110,10 @@ class EnvFactory:
     seed: int = 0
     device: str = "cpu"
     teacher: bool = True
+    steps_taken: int = 0
 
     def __call__(self) -> TransformedEnv:
-        return make_training_env(
+        env = make_training_env(
             self.formation,
             self.num_envs,
             self.seed,
@@ -118,6 +121,8 @@ class EnvFactory:
             device=self.device,
             teacher=self.teacher,
         )
+        env.base_env.steps_taken = self.steps_taken
+        return env
 
 
 @dataclass(frozen=True)
@@ -203,9 +208,11 @@ def make_collector(
     }
     if options.in_process:
         return Collector(env, explore, auto_register_policy_transforms=False, **common)
-    factories = [env_factory] * options.workers
-    if options.backend == "ray":
-        collector = _ray_collector(options, factories, policy_factory, common)
+    ray_collector = _require_ray() if options.backend == "ray" else None
+    steps = iteration * frames_per_batch // (env_factory.num_envs * options.workers)
+    factories = [dataclasses.replace(env_factory, steps_taken=steps)] * options.workers
+    if ray_collector is not None:
+        collector = _ray_collector(ray_collector, options, factories, policy_factory, common)
     else:
         kind = MultiSyncCollector if options.sync else MultiAsyncCollector
         collector = kind(
@@ -223,9 +230,8 @@ def make_collector(
     return collector
 
 
-def _ray_collector(
-    options: CollectorOptions, factories: list, policy_factory: PolicyFactory, common: Mapping
-) -> BaseCollector:
+def _require_ray() -> type:
+    """TorchRL's ``RayCollector``; ``ImportError`` saying what to install when Ray is missing."""
     try:
         from torchrl.collectors.distributed import RayCollector
     except ImportError as err:  # pragma: no cover - torchrl ships it
@@ -234,11 +240,21 @@ def _ray_collector(
         raise ImportError(
             'collector.backend=ray needs ray: pip install -e ".[distributed]"'
         ) from None
+    return RayCollector
+
+
+def _ray_collector(
+    ray_class: type,
+    options: CollectorOptions,
+    factories: list,
+    policy_factory: PolicyFactory,
+    common: Mapping,
+) -> BaseCollector:
     with warnings.catch_warnings():
         # "The policy is not an nn.Module ... update_policy_weights_ will be a no-op": said of
         # the absent central policy; the weights go out explicitly (update_weights)
         warnings.filterwarnings("ignore", message="The policy is not an nn.Module")
-        return RayCollector(
+        return ray_class(
             factories,
             policy_factory=policy_factory,
             collector_class=Collector,
