@@ -228,7 +228,8 @@ def test_the_training_noise_fades_out_and_is_never_in_evaluation():
     clean = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0)
     noisy = FormationEnv("paper-5", num_envs=6, obstacles="bank", seed=0, config=cfg)
     actions = _actions(clean, 14)
-    for t, (a, b) in enumerate(zip(_rollout(clean, actions), _rollout(noisy, actions)), 1):
+    pairs = zip(_rollout(clean, actions), _rollout(noisy, actions), strict=True)
+    for t, (a, b) in enumerate(pairs, 1):
         assert torch.equal(a["followers", "position"], b["followers", "position"])
         same = torch.equal(a["followers", "observation"], b["followers", "observation"])
         assert same == (t >= 10), t  # the bank draws nothing else: only the noise differs
