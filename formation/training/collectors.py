@@ -208,11 +208,11 @@ def make_collector(
     }
     if options.in_process:
         return Collector(env, explore, auto_register_policy_transforms=False, **common)
-    ray_collector = _require_ray() if options.backend == "ray" else None
+    ray_class = _require_ray() if options.backend == "ray" else None
     steps = iteration * frames_per_batch // (env_factory.num_envs * options.workers)
     factories = [dataclasses.replace(env_factory, steps_taken=steps)] * options.workers
-    if ray_collector is not None:
-        collector = _ray_collector(ray_collector, options, factories, policy_factory, common)
+    if ray_class is not None:
+        collector = _ray_collector(ray_class, options, factories, policy_factory, common)
     else:
         kind = MultiSyncCollector if options.sync else MultiAsyncCollector
         collector = kind(
