@@ -7,8 +7,7 @@ import dataclasses
 import math
 from typing import Any
 
-__all__ = ["check_types", "check", "finite_pair", "REMOVED_OPTIONS", "add_change"]
-__all__ += ["at_least_zero"]
+__all__ = ["check_types", "check", "at_least_zero", "finite_pair", "REMOVED_OPTIONS", "add_change"]
 
 
 def check_types(group: object) -> None:

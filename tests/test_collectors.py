@@ -109,6 +109,21 @@ def _collect_and_learn(cfg) -> list:
     return batches
 
 
+def test_the_workers_envs_start_where_the_training_env_stands():
+    """A resumed run's envs have taken steps (the training noise's fade): the workers' factories
+    carry the training env's count."""
+    cfg = config(*SHORT, "collector.workers=2")
+    env, _, explore = recipe.build(cfg)
+    env.base_env.steps_taken = 70  # as checkpointing.resume sets it
+    collector = recipe.collection(cfg, env, explore)(
+        total_frames=120, init_random_frames=40, iteration=7
+    )
+    try:
+        assert [f.steps_taken for f in collector.create_env_fn] == [70, 70]
+    finally:
+        collector.shutdown()
+
+
 def test_two_sync_workers_collect_with_the_trainers_weights_the_same_twice():
     """Each iteration stacks both workers' batches; after an update the workers act with the
     trainer's weights (the batch's pre-tanh outputs are the trainer's actors' on its

@@ -188,7 +188,8 @@ def make_collector(
 
     Args:
         options: which collector, how many workers.
-        env: the training process's env (the collector's env with one in-process worker).
+        env: the training process's env (the collector's env with one in-process worker;
+            with workers, their envs start at its ``steps_taken``).
         explore: the trainer's exploration policy (run in process, or the weights' source).
         env_factory: a worker's env, ``env.num_envs / workers`` formations.
         policy_factory: a worker's policy.
@@ -209,7 +210,7 @@ def make_collector(
     if options.in_process:
         return Collector(env, explore, auto_register_policy_transforms=False, **common)
     ray_class = _require_ray() if options.backend == "ray" else None
-    steps = iteration * frames_per_batch // (env_factory.num_envs * options.workers)
+    steps = env.base_env.steps_taken  # a resumed run's (checkpointing.resume sets it)
     factories = [dataclasses.replace(env_factory, steps_taken=steps)] * options.workers
     if ray_class is not None:
         collector = _ray_collector(ray_class, options, factories, policy_factory, common)
